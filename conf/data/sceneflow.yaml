@@ -1,0 +1,36 @@
+# Real SceneFlow (FlyingThings3D + Monkaa + Driving finalpass, 35,454 train / 4,370 test pairs)
+# as the archives unpack: root/{FlyingThings3D,Monkaa,Driving}/{frames_finalpass,disparity}/...
+# GwcNet's recipe: random 256x512 crops for training, full 540x960 frames at test,
+# batch size 16 in total (the default of GwcNet's main.py, which its sceneflow.sh keeps; split it
+# over devices: with DDP batch_size is per device, e.g. 2 per GPU on 8 GPUs).
+# Evaluation counts pixels with 0 < gt < 192 (max_disp_valid).
+_target_: icg_lightning.data.datamodule.StereoDataModule
+root: ${paths.data_dir}/sceneflow
+prepare: null
+
+train_dataset:
+  _target_: icg_lightning.data.sceneflow.SceneFlowDataset
+  _partial_: true
+  split: train
+  subsets: [FlyingThings3D, Monkaa, Driving]
+  render_pass: finalpass
+  max_disp_valid: 192
+  transform:
+    _target_: icg_lightning.data.transforms.RandomCrop
+    height: 256
+    width: 512
+
+val_dataset:
+  _target_: icg_lightning.data.sceneflow.SceneFlowDataset
+  _partial_: true
+  split: test
+  subsets: [FlyingThings3D]
+  render_pass: finalpass
+  max_disp_valid: 192
+
+test_dataset: ${.val_dataset}
+
+batch_size: 16
+eval_batch_size: 1
+num_workers: 2
+pin_memory: true

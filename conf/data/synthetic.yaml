@@ -1,0 +1,40 @@
+# The embedded default: a seeded synthetic stereo set, generated once into `root` in the
+# FlyingThings3D finalpass layout (so SceneFlowDataset reads it) and reused while the settings in
+# `prepare` stay the same. 400 + 40 pairs at 160x320 take about 30-40 s on one core.
+_target_: icg_lightning.data.datamodule.StereoDataModule
+root: ${paths.data_dir}/synthetic
+
+prepare:
+  _target_: icg_lightning.data.synthetic.ensure_synthetic
+  _partial_: true
+  num_train: 400
+  num_test: 40
+  height: 160
+  width: 320
+  max_disp: 64    # every generated disparity lies in [1, 64]
+  seed: 0
+
+train_dataset:
+  _target_: icg_lightning.data.sceneflow.SceneFlowDataset
+  _partial_: true
+  split: train
+  subsets: [FlyingThings3D]
+  name: synthetic
+  transform:
+    _target_: icg_lightning.data.transforms.RandomCrop
+    height: 128
+    width: 256
+
+val_dataset:
+  _target_: icg_lightning.data.sceneflow.SceneFlowDataset
+  _partial_: true
+  split: test
+  subsets: [FlyingThings3D]
+  name: synthetic
+
+test_dataset: ${.val_dataset}
+
+batch_size: 4
+eval_batch_size: 1
+num_workers: 2
+pin_memory: false

@@ -1,0 +1,80 @@
+"""Metric values against hand-computed ones."""
+
+import math
+
+import pytest
+import torch
+
+from icg_lightning.metrics import DisparityMetrics, disparity_metrics
+
+
+def test_single_image_hand_computed():
+    gt = torch.tensor([[10.0, 10.0], [100.0, 20.0]])
+    pred = torch.tensor([[10.5, 12.5], [104.0, 23.5]])
+    # errors 0.5, 2.5, 4.0, 3.5
+    m = disparity_metrics(pred, gt, torch.ones(2, 2, dtype=torch.bool))
+    assert m["epe"].item() == pytest.approx((0.5 + 2.5 + 4.0 + 3.5) / 4)
+    assert m["bad1"].item() == pytest.approx(75.0)
+    assert m["bad2"].item() == pytest.approx(75.0)
+    assert m["bad3"].item() == pytest.approx(50.0)
+    # D1: > 3 px and > 5 %: 4.0 > 5.0 (5 % of 100)? no; 3.5 > 1.0 (5 % of 20)? yes -> 1 of 4
+    assert m["d1"].item() == pytest.approx(25.0)
+
+
+def test_mask_and_max_disp():
+    gt = torch.tensor([[10.0, 200.0, 30.0]])
+    pred = torch.tensor([[11.0, 0.0, 30.0]])
+    valid = torch.tensor([[True, True, False]])
+    m = disparity_metrics(pred, gt, valid, max_disp=192)
+    # only the first pixel counts: 200 >= 192, the third is invalid
+    assert m["epe"].item() == pytest.approx(1.0)
+    m_all = disparity_metrics(pred, gt, valid, max_disp=None)
+    assert m_all["epe"].item() == pytest.approx((1.0 + 200.0) / 2)
+
+
+def test_per_image_mean_versus_pooled():
+    gt = torch.zeros(2, 1, 1, 4) + 5.0
+    pred = gt.clone()
+    pred[0, 0, 0, :] += 1.0  # image 0: 4 pixels, error 1
+    pred[1, 0, 0, 0] += 3.0  # image 1: only 1 valid pixel, error 3
+    valid = torch.ones_like(gt, dtype=torch.bool)
+    valid[1, 0, 0, 1:] = False
+    per_image = disparity_metrics(pred, gt, valid)
+    pooled = disparity_metrics(pred, gt, valid, reduction="pooled")
+    assert per_image["epe"].item() == pytest.approx((1.0 + 3.0) / 2)
+    assert pooled["epe"].item() == pytest.approx((4 * 1.0 + 3.0) / 5)
+
+
+def test_image_without_valid_pixels_is_skipped_and_nan_when_alone():
+    gt = torch.ones(2, 1, 2, 2) * 4
+    pred = gt + 2
+    valid = torch.zeros_like(gt, dtype=torch.bool)
+    valid[0] = True
+    assert disparity_metrics(pred, gt, valid)["epe"].item() == pytest.approx(2.0)
+    assert math.isnan(disparity_metrics(pred, gt, torch.zeros_like(valid))["epe"].item())
+
+
+def test_torchmetric_matches_functional_over_batches():
+    torch.manual_seed(0)
+    gt = torch.rand(5, 1, 8, 9) * 50
+    pred = gt + torch.randn_like(gt) * 3
+    valid = torch.rand_like(gt) > 0.3
+    metric = DisparityMetrics()
+    metric.update(pred[:2], gt[:2], valid[:2])
+    metric.update(pred[2:], gt[2:], valid[2:])
+    got = metric.compute()
+    want = disparity_metrics(pred, gt, valid)
+    for k in want:
+        assert got[k].item() == pytest.approx(want[k].item(), rel=1e-5)
+    pooled = DisparityMetrics(reduction="pooled")
+    pooled.update(pred, gt, valid)
+    assert pooled.compute()["bad3"].item() == pytest.approx(
+        disparity_metrics(pred, gt, valid, reduction="pooled")["bad3"].item(), rel=1e-5
+    )
+
+
+def test_shape_errors_are_clear():
+    with pytest.raises(ValueError, match="shape mismatch"):
+        disparity_metrics(torch.zeros(2, 3), torch.zeros(3, 2), torch.ones(3, 2, dtype=torch.bool))
+    with pytest.raises(ValueError, match=r"\[B,1,H,W\]"):
+        disparity_metrics(torch.zeros(1, 2, 3, 3), torch.zeros(1, 2, 3, 3), torch.ones(1, 2, 3, 3))
