@@ -1,0 +1,13 @@
+# Best checkpoint by validation EPE, plus last; learning-rate monitor.
+model_checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+  filename: "epoch_{epoch:03d}"
+  monitor: ${optimized_metric}
+  mode: min
+  save_last: true
+  save_top_k: 1
+  auto_insert_metric_name: false
+lr_monitor:
+  _target_: lightning.pytorch.callbacks.LearningRateMonitor
+  logging_interval: step

@@ -1,0 +1,21 @@
+# Evaluation: python -m icg_lightning.eval ckpt_path=PATH [data=NAME | benchmarks=[a,b,...]]
+#
+# Runs the bare network (no teacher, no ICG heads) on each benchmark's test loader, prints a
+# metrics table and writes it as JSON and Markdown into the run folder. The network's
+# architecture is read from the checkpoint unless `model=` is given.
+defaults:
+  - _self_
+  - data: synthetic
+  - model: null
+  - trainer: default
+  - paths: default
+  - hydra: default
+
+task_name: eval
+tags: [eval]
+seed: 12345
+ckpt_path: ???
+# null: evaluate `data` only; else a list of data options, e.g. [kitti12,kitti15,middlebury_h]
+benchmarks: null
+eval_max_disp: 192
+eval_pad_multiple: 32

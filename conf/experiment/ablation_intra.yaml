@@ -1,0 +1,12 @@
+# @package _global_
+# Paper Table 4 (ablation of the components, GwcNet on SceneFlow), row: icg=intra.
+#   python -m icg_lightning.train +experiment=ablation_intra data.root=/path/to/sceneflow
+# All four rows as one sweep:
+#   python -m icg_lightning.train -m +experiment=ablation_full icg=none,intra,intra_soft,full
+# With model=igev_stereo optim=igev trainer.max_epochs=80 the same rows give the IGEV-Stereo half.
+defaults:
+  - sceneflow_gwcnet
+  - override /icg: intra
+
+task_name: ablation_intra
+tags: [sceneflow, gwcnet, ablation, intra]

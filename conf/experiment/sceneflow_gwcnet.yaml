@@ -1,0 +1,21 @@
+# @package _global_
+# GwcNet-gc on SceneFlow with the full ICG method (paper Table 4, last GwcNet row; Table 1).
+#   python -m icg_lightning.train +experiment=sceneflow_gwcnet data.root=/path/to/sceneflow
+# Recipe (paper sec. 4.1): 64 epochs, Adam 1e-3 halved after epochs 20/32/40/48/56, batch 8
+# (data.batch_size is per GPU: 4 GPUs x 2 with trainer=ddp), random 256x512 crops; the paper's
+# teacher is SuperPoint + SuperGlue (teacher.superpoint_weights=... teacher.superglue_weights=...).
+defaults:
+  - override /data: sceneflow
+  - override /model: gwcnet_gc
+  - override /teacher: superpoint_superglue
+  - override /icg: full
+  - override /optim: gwcnet
+  - override /trainer: gpu
+
+task_name: sceneflow_gwcnet
+tags: [sceneflow, gwcnet, icg]
+test_benchmarks: []
+trainer:
+  max_epochs: 64
+module:
+  image_log_every_n_steps: 1000

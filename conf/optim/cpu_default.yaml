@@ -1,0 +1,17 @@
+# The embedded default's short CPU schedule: Adam lr 1e-3, one-cycle over the whole run
+# (total_steps is filled in from the trainer), so a run of a few thousand steps still ends at
+# a low learning rate. Not a paper recipe: see optim/gwcnet.yaml and optim/igev.yaml for those.
+optimizer:
+  _target_: torch.optim.Adam
+  _partial_: true
+  lr: 1.0e-3
+  betas: [0.9, 0.999]
+scheduler:
+  _target_: torch.optim.lr_scheduler.OneCycleLR
+  _partial_: true
+  max_lr: 1.0e-3
+  pct_start: 0.05
+  anneal_strategy: cos
+  cycle_momentum: false
+interval: step
+gradient_clip_val: null

@@ -1,0 +1,45 @@
+# Training entry point: python -m icg_lightning.train [+experiment=NAME] [group=option ...]
+#
+# With no arguments this is the embedded default: it generates the synthetic stereo set (once),
+# trains a CPU-sized GwcNet with the ICG losses distilled from the offline ALIKED + LightGlue
+# teacher, then evaluates on the synthetic test split and on the real Middlebury Motorcycle pair.
+# `experiment` is deliberately not in the defaults list, so `+experiment=NAME` works.
+defaults:
+  - _self_
+  - data: synthetic
+  - model: gwcnet_cpu
+  - teacher: aliked_lightglue
+  - icg: full
+  - optim: cpu_default
+  - trainer: default
+  - logger: tensorboard
+  - callbacks: default
+  - paths: default
+  - hydra: default
+  - debug: null
+
+task_name: train
+tags: [default]
+seed: 12345
+
+# fit, then test the best checkpoint on data's test split and on each of `test_benchmarks`
+# (names of options of the data group; each is evaluated with its own test loader).
+train: true
+test: true
+test_benchmarks: [motorcycle]
+ckpt_path: null # resume training (weights, optimizer, epoch) from this checkpoint
+init_from: null # start from these network weights (fine-tuning); a checkpoint or an exported file
+# the metric returned to a Hydra sweeper (Optuna etc.) and used for the best checkpoint
+optimized_metric: val/epe
+
+module:
+  _target_: icg_lightning.module.StereoLitModule
+  net: ${model}
+  teacher: ${teacher}
+  icg: ${icg}
+  optimizer: ${optim.optimizer}
+  scheduler: ${optim.scheduler}
+  scheduler_interval: ${optim.interval}
+  eval_max_disp: 192 # metrics on valid & gt < eval_max_disp (SceneFlow protocol)
+  eval_pad_multiple: 32 # test-time padding (replicate), cropped back before the metrics
+  image_log_every_n_steps: 200 # TensorBoard pictures (left, GT, prediction, error)

@@ -1,0 +1,50 @@
+"""Rebuild the bare network from a training checkpoint or an exported weights file.
+
+Two formats are read:
+
+* a Lightning checkpoint written by ``train``: ``state_dict`` holds ``net.*`` (and the ICG heads'
+  ``icg.*``, ignored here), ``model_config`` the resolved ``cfg.model``;
+* an exported file written by ``export``: ``state_dict`` is the bare network's own state dict,
+  ``model_config`` the same config.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch import nn
+
+__all__ = ["load_checkpoint", "network_state_dict", "build_network"]
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
+        raise ValueError(f"{path} is neither a training checkpoint nor an exported network file")
+    return ckpt
+
+
+def network_state_dict(ckpt: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """The bare network's weights: ``net.*`` of a training checkpoint, or the whole exported dict."""
+    state = ckpt["state_dict"]
+    if any(k.startswith("net.") for k in state):
+        return {k[len("net.") :]: v for k, v in state.items() if k.startswith("net.")}
+    return dict(state)
+
+
+def build_network(ckpt: dict[str, Any], model_cfg: DictConfig | dict | None = None) -> nn.Module:
+    """Instantiate the network from ``model_cfg`` (or the checkpoint's) and load it strictly."""
+    if model_cfg is None:
+        model_cfg = ckpt.get("model_config")
+        if model_cfg is None:
+            raise ValueError("the checkpoint holds no model_config: give the architecture with model=NAME")
+    net = hydra.utils.instantiate(OmegaConf.create(model_cfg) if isinstance(model_cfg, dict) else model_cfg)
+    net.load_state_dict(network_state_dict(ckpt), strict=True)
+    return net.eval()

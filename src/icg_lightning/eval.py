@@ -1,0 +1,56 @@
+"""Evaluate a checkpoint on one or several benchmarks with the bare network.
+
+    python -m icg_lightning.eval ckpt_path=PATH data=motorcycle
+    python -m icg_lightning.eval ckpt_path=PATH benchmarks=[kitti12,kitti15,middlebury_h]
+
+Only ``net`` runs (no teacher, no ICG heads): exactly the baseline's inference cost. Prints the
+metrics table and writes ``results.json`` and ``results.md`` into the run folder.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import hydra
+import lightning.pytorch as pl
+from omegaconf import DictConfig
+
+from icg_lightning.checkpoints import build_network, load_checkpoint
+from icg_lightning.module import StereoLitModule
+from icg_lightning.train import _eval_trainer_kwargs, data_option_name
+from icg_lightning.utils import benchmark_config, evaluate_benchmark, task_wrapper, write_results
+
+log = logging.getLogger(__name__)
+
+
+@task_wrapper
+def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
+    """Evaluate ``cfg.ckpt_path`` on ``cfg.benchmarks`` (or ``cfg.data``); returns the results."""
+    if cfg.get("seed") is not None:
+        pl.seed_everything(cfg.seed, workers=True)
+    ckpt = load_checkpoint(cfg.ckpt_path)
+    net = build_network(ckpt, cfg.get("model"))
+    module = StereoLitModule(
+        net, eval_max_disp=cfg.eval_max_disp, eval_pad_multiple=cfg.eval_pad_multiple
+    )
+    names = list(cfg.benchmarks) if cfg.get("benchmarks") else [None]
+    results: dict[str, dict[str, float]] = {}
+    for name in names:
+        data_cfg = cfg.data if name is None else benchmark_config(cfg, name)
+        metrics, _ = evaluate_benchmark(module, data_cfg, _eval_trainer_kwargs(cfg))
+        results[name or data_option_name()] = metrics
+    write_results(results, cfg.paths.output_dir)
+    for name, r in results.items():
+        cells = ", ".join(f"{k} {v:.3f}" for k, v in sorted(r.items()))
+        print(f"{name}: {cells}")  # noqa: T201 - the command's output is this table
+    return results
+
+
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="eval")
+def main(cfg: DictConfig) -> Any:
+    evaluate(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,236 @@
+"""StereoLitModule: wires a stereo network, the frozen teacher and the ICG heads; logs.
+
+Everything that computes lives elsewhere: the network and its disparity loss in ``models/``, the
+teacher in ``teachers/``, the ICG decoders and losses in ``icg/``, the metrics in ``metrics.py``.
+This module only decides what runs when:
+
+* training: ``net.features`` -> ``net.decode`` -> ``net.disparity_loss``; when an ICG term needs
+  it, the teacher runs on the same (augmented) pair and the ICG heads read the unary features;
+  ``L_total = L_disp + sum_k lambda_k L_k`` (paper eq. 4);
+* validation / test / predict: ``net`` alone on replicate-padded inputs, so inference costs
+  exactly what the baseline costs.
+
+The teacher is frozen and deliberately *not* a registered submodule: it is never in the
+optimizer, never in ``state_dict()`` (so not in checkpoints), and not wrapped by DDP. It is moved
+to the module's device lazily.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+from torch import Tensor, nn
+
+from icg_lightning.metrics import DisparityMetrics
+from icg_lightning.models import unary_features
+from icg_lightning.padding import pad_to_multiple, unpad
+from icg_lightning.viz import disparity_image, error_image
+
+log = logging.getLogger(__name__)
+
+__all__ = ["StereoLitModule"]
+
+
+class StereoLitModule(pl.LightningModule):
+    """Train / evaluate a stereo network with optional ICG distillation.
+
+    Args:
+        net: the stereo network (model contract in ``docs/contracts.md``).
+        teacher: frozen detector + matcher, or ``None`` (``teacher=none``).
+        icg: the ICG heads, a module or a partial taking ``feature_channels`` and
+            ``feature_stride``; ``None`` for baseline training (``icg=none``).
+        optimizer: partial ``torch.optim`` constructor (Hydra ``_partial_: true``).
+        scheduler: partial LR scheduler constructor or ``None``. ``OneCycleLR`` without
+            ``total_steps`` gets ``trainer.estimated_stepping_batches``.
+        scheduler_interval: ``"epoch"`` or ``"step"``.
+        eval_max_disp: metrics are computed on ``valid & gt < eval_max_disp``.
+        eval_pad_multiple: validation/test inputs are padded to this multiple (replicate).
+        image_log_every_n_steps: TensorBoard pictures every N training steps (0: never).
+    """
+
+    def __init__(
+        self,
+        net: nn.Module,
+        teacher: nn.Module | None = None,
+        icg: nn.Module | Callable[..., nn.Module] | None = None,
+        optimizer: Callable[..., torch.optim.Optimizer] | None = None,
+        scheduler: Callable[..., Any] | None = None,
+        scheduler_interval: str = "epoch",
+        eval_max_disp: float = 192,
+        eval_pad_multiple: int = 32,
+        image_log_every_n_steps: int = 200,
+    ) -> None:
+        super().__init__()
+        self.net = net
+        if icg is not None and not isinstance(icg, nn.Module):
+            icg = icg(feature_channels=net.feature_channels, feature_stride=net.feature_stride)
+        self.icg = icg
+        if self.icg is not None and self.icg.needs_teacher and teacher is None:
+            raise ValueError(
+                "the ICG losses need a teacher, but teacher=none: choose a teacher "
+                "(e.g. teacher=aliked_lightglue) or icg=none"
+            )
+        # A list hides the teacher from nn.Module registration (optimizer, state_dict, DDP).
+        self._teacher = [teacher] if teacher is not None else []
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = scheduler
+        if scheduler_interval not in ("epoch", "step"):
+            raise ValueError(f"scheduler_interval must be 'epoch' or 'step', got {scheduler_interval!r}")
+        self.scheduler_interval = scheduler_interval
+        self.eval_max_disp = eval_max_disp
+        self.eval_pad_multiple = eval_pad_multiple
+        self.image_log_every_n_steps = image_log_every_n_steps
+        # The resolved model config, stored in checkpoints so eval/export rebuild the bare net.
+        self.model_config: dict | None = None
+        self.val_metrics = DisparityMetrics(max_disp=eval_max_disp)
+        self.test_metrics = nn.ModuleDict({"all": DisparityMetrics(max_disp=eval_max_disp)})
+
+    # ------------------------------------------------------------------ teacher
+    @property
+    def teacher(self) -> nn.Module | None:
+        return self._teacher[0] if self._teacher else None
+
+    def run_teacher(self, left: Tensor, right: Tensor) -> dict[str, Tensor]:
+        teacher = self.teacher
+        if next(teacher.parameters(), torch.empty(0)).device != left.device:
+            teacher.to(left.device)
+        with torch.no_grad():
+            return teacher(left, right)
+
+    # ------------------------------------------------------------------ training
+    def compute_losses(self, batch: dict[str, Any]) -> tuple[dict[str, Tensor], dict[str, Any], dict]:
+        """All loss terms of one batch.
+
+        Returns:
+            ``(losses, stats, out)``: ``losses`` has ``total``, ``disp`` and each enabled ICG term
+            (unweighted); ``stats`` the ICG heads' detached counters; ``out`` the network output.
+        """
+        left, right = batch["left"], batch["right"]
+        feats_l, feats_r = self.net.features(left, right)
+        out = self.net.decode(feats_l, feats_r, left, right)
+        losses = {"disp": self.net.disparity_loss(out, batch["disp"], batch["valid"])}
+        total = losses["disp"]
+        stats: dict[str, Any] = {}
+        if self.icg is not None:
+            teacher_out = self.run_teacher(left, right) if self.icg.needs_teacher else None
+            icg_losses, stats = self.icg(
+                unary_features(feats_l), unary_features(feats_r), teacher_out, batch
+            )
+            for name, value in icg_losses.items():
+                losses[name] = value
+                total = total + self.icg.weights[name] * value
+        losses["total"] = total
+        return losses, stats, out
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
+        losses, stats, out = self.compute_losses(batch)
+        bs = batch["left"].shape[0]
+        for name, value in losses.items():
+            self.log(f"train/loss_{name}", value.detach(), prog_bar=name == "total", batch_size=bs)
+        for name, value in stats.items():
+            self.log(f"train/{name}", torch.as_tensor(value, dtype=torch.float32), batch_size=bs)
+        with torch.no_grad():
+            mask = batch["valid"] & (batch["disp"] < self.net.max_disp)
+            epe = (out["disp"] - batch["disp"]).abs()[mask].mean()
+        self.log("train/epe", epe, prog_bar=True, batch_size=bs)
+        every = self.image_log_every_n_steps
+        if every and self.global_step % every == 0:
+            self._log_images("train", batch, out["disp"].detach())
+        return losses["total"]
+
+    # ------------------------------------------------------------------ evaluation
+    @torch.no_grad()
+    def predict_disparity(self, left: Tensor, right: Tensor) -> Tensor:
+        """The bare network on padded inputs; ``[B,1,H,W]`` at the input size."""
+        padded_l, pads = pad_to_multiple(left, self.eval_pad_multiple)
+        padded_r, _ = pad_to_multiple(right, self.eval_pad_multiple)
+        return unpad(self.net(padded_l, padded_r)["disp"], pads)
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        pred = self.predict_disparity(batch["left"], batch["right"])
+        self.val_metrics.update(pred, batch["disp"], batch["valid"])
+        if batch_idx == 0:
+            self._log_images("val", batch, pred)
+
+    def on_validation_epoch_end(self) -> None:
+        for name, value in self.val_metrics.compute().items():
+            self.log(f"val/{name}", value, prog_bar=name == "epe", sync_dist=False)
+        self.val_metrics.reset()
+
+    def _test_masks(self, batch: dict[str, Any]) -> dict[str, Tensor]:
+        """The pixel sets of the paper's tables: all, non-occluded, occluded."""
+        valid = batch["valid"]
+        masks = {"all": valid}
+        if "noc_valid" in batch:
+            masks["noc"] = batch["noc_valid"] & valid
+            masks["occ"] = valid & ~batch["noc_valid"]
+        elif "occ" in batch:
+            masks["noc"] = valid & ~batch["occ"]
+            masks["occ"] = valid & batch["occ"]
+        return masks
+
+    def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        pred = self.predict_disparity(batch["left"], batch["right"])
+        for name, mask in self._test_masks(batch).items():
+            if name not in self.test_metrics:
+                self.test_metrics[name] = DisparityMetrics(max_disp=self.eval_max_disp).to(self.device)
+            self.test_metrics[name].update(pred, batch["disp"], mask)
+
+    def on_test_epoch_end(self) -> None:
+        for split, metric in self.test_metrics.items():
+            if metric.update_count == 0:
+                continue
+            prefix = "test" if split == "all" else f"test_{split}"
+            for name, value in metric.compute().items():
+                self.log(f"{prefix}/{name}", value)
+            metric.reset()
+
+    def predict_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
+        return self.predict_disparity(batch["left"], batch["right"])
+
+    # ------------------------------------------------------------------ optimisation
+    def configure_optimizers(self):
+        if self.optimizer_factory is None:
+            raise ValueError("no optimizer configured (cfg.optim.optimizer)")
+        # The teacher is not registered, so parameters() is the network plus the ICG heads.
+        optimizer = self.optimizer_factory(params=[p for p in self.parameters() if p.requires_grad])
+        if self.scheduler_factory is None:
+            return optimizer
+        factory = self.scheduler_factory
+        keywords = getattr(factory, "keywords", {})
+        if getattr(factory, "func", None) is torch.optim.lr_scheduler.OneCycleLR and not (
+            "total_steps" in keywords or "epochs" in keywords
+        ):
+            scheduler = factory(optimizer, total_steps=int(self.trainer.estimated_stepping_batches))
+        else:
+            scheduler = factory(optimizer)
+        return {
+            "optimizer": optimizer,
+            "lr_scheduler": {"scheduler": scheduler, "interval": self.scheduler_interval},
+        }
+
+    # ------------------------------------------------------------------ checkpoints & logging
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        if self.model_config is not None:
+            checkpoint["model_config"] = self.model_config
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        self.model_config = checkpoint.get("model_config", self.model_config)
+
+    def _log_images(self, stage: str, batch: dict[str, Any], pred: Tensor) -> None:
+        experiment = getattr(self.logger, "experiment", None)
+        if experiment is None or not hasattr(experiment, "add_image"):
+            return
+        gt, valid = batch["disp"][0, 0], batch["valid"][0, 0]
+        vmax = float(gt[valid].max()) if valid.any() else float(pred[0].max())
+        step = self.global_step
+        experiment.add_image(f"{stage}/left", batch["left"][0].clamp(0, 1), step)
+        experiment.add_image(f"{stage}/gt", disparity_image(gt, vmax, valid), step, dataformats="HWC")
+        experiment.add_image(f"{stage}/pred", disparity_image(pred[0, 0], vmax), step, dataformats="HWC")
+        experiment.add_image(
+            f"{stage}/error", error_image(pred[0, 0], gt, valid), step, dataformats="HWC"
+        )

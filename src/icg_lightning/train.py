@@ -1,0 +1,117 @@
+"""Train a stereo network (optionally with ICG) and evaluate it.
+
+    python -m icg_lightning.train                              # the embedded default
+    python -m icg_lightning.train +experiment=ablation_intra   # a paper experiment
+    python -m icg_lightning.train -m icg=none,intra,intra_soft,full   # a sweep
+
+Steps: seed; build data module, LightningModule (network + teacher + ICG heads), callbacks,
+loggers and trainer from the config; fit; test the best checkpoint on the data's test split and
+on each of ``test_benchmarks``; write ``results.json`` / ``results.md`` and a disparity picture per
+benchmark into the run folder. Returns the value of ``optimized_metric`` for Hydra sweepers.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import hydra
+import lightning.pytorch as pl
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from icg_lightning.checkpoints import load_checkpoint, network_state_dict
+from icg_lightning.utils import (
+    benchmark_config,
+    evaluate_benchmark,
+    instantiate_list,
+    save_prediction_picture,
+    task_wrapper,
+    write_results,
+)
+
+log = logging.getLogger(__name__)
+
+
+def data_option_name() -> str:
+    """The chosen ``data=`` option (e.g. ``synthetic``), or ``data`` outside a Hydra run."""
+    try:
+        return HydraConfig.get().runtime.choices.get("data") or "data"
+    except ValueError:
+        return "data"
+
+
+def _eval_trainer_kwargs(cfg: DictConfig) -> dict[str, Any]:
+    keys = ("accelerator", "precision", "limit_test_batches", "fast_dev_run")
+    kwargs = {k: cfg.trainer[k] for k in keys if k in cfg.trainer}
+    kwargs["devices"] = 1  # metrics of a single process: no DDP duplication at test time
+    kwargs["default_root_dir"] = cfg.paths.output_dir
+    return kwargs
+
+
+@task_wrapper
+def train(cfg: DictConfig) -> dict[str, Any]:
+    """Fit and test according to ``cfg``; returns the collected metrics."""
+    if cfg.get("seed") is not None:
+        pl.seed_everything(cfg.seed, workers=True)
+    out_dir = Path(cfg.paths.output_dir)
+
+    log.info("data: %s", cfg.data._target_)
+    datamodule: pl.LightningDataModule = hydra.utils.instantiate(cfg.data)
+    log.info("module: net=%s teacher=%s icg=%s", cfg.model._target_,
+             cfg.teacher._target_ if cfg.get("teacher") else None,
+             cfg.icg._target_ if cfg.get("icg") else None)
+    module: pl.LightningModule = hydra.utils.instantiate(cfg.module)
+    module.model_config = OmegaConf.to_container(cfg.model, resolve=True)
+    if cfg.get("init_from"):
+        weights = network_state_dict(load_checkpoint(cfg.init_from))
+        module.net.load_state_dict(weights, strict=True)
+        log.info("network initialised from %s", cfg.init_from)
+    n_net = sum(p.numel() for p in module.net.parameters())
+    n_icg = sum(p.numel() for p in module.icg.parameters()) if module.icg is not None else 0
+    log.info("parameters: network %d, ICG heads %d (dropped at inference)", n_net, n_icg)
+
+    callbacks = instantiate_list(cfg.get("callbacks"))
+    loggers = instantiate_list(cfg.get("logger"))
+    trainer: pl.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+
+    metrics: dict[str, Any] = {}
+    if cfg.get("train", True):
+        trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+        metrics.update({k: float(v) for k, v in trainer.callback_metrics.items()})
+
+    if cfg.get("test", True):
+        best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
+        if best:
+            log.info("testing the best checkpoint: %s", best)
+            state = torch.load(best, map_location="cpu", weights_only=False)["state_dict"]
+            module.load_state_dict(state)
+        elif cfg.get("train", True):
+            log.warning("no best checkpoint (no validation ran?): testing the current weights")
+        results: dict[str, dict[str, float]] = {}
+        names = [data_option_name()] + list(cfg.get("test_benchmarks") or [])
+        for name in names:
+            data_cfg = cfg.data if name == names[0] else benchmark_config(cfg, name)
+            bench_metrics, bench_dm = evaluate_benchmark(module, data_cfg, _eval_trainer_kwargs(cfg))
+            results[name] = bench_metrics
+            if not cfg.trainer.get("fast_dev_run"):
+                save_prediction_picture(module, bench_dm, out_dir / "predictions" / f"{name}.png")
+        write_results(results, out_dir)
+        for name, r in results.items():
+            log.info("%s: EPE %.3f px, bad-2 %.2f %%", name, r.get("test/epe", float("nan")),
+                     r.get("test/bad2", float("nan")))
+        metrics["test"] = results
+    return metrics
+
+
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="train")
+def main(cfg: DictConfig) -> float | None:
+    metrics = train(cfg)
+    value = metrics.get(cfg.get("optimized_metric") or "")
+    return float(value) if value is not None else None
+
+
+if __name__ == "__main__":
+    main()

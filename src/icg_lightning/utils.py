@@ -1,0 +1,128 @@
+"""Glue shared by the entry points: instantiation, benchmarks, result files, pictures."""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import hydra
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from icg_lightning.data.io import write_image, write_pfm
+from icg_lightning.viz import disparity_image, error_image, side_by_side
+
+log = logging.getLogger(__name__)
+
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+
+__all__ = [
+    "CONF_DIR",
+    "task_wrapper",
+    "instantiate_list",
+    "benchmark_config",
+    "evaluate_benchmark",
+    "write_results",
+    "save_prediction_picture",
+]
+
+
+def task_wrapper(task: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:
+    """Log a failing job's exception and re-raise it (Hydra's multirun reports it per job)."""
+
+    @functools.wraps(task)
+    def wrapped(cfg: DictConfig) -> Any:
+        try:
+            return task(cfg)
+        except Exception:
+            log.exception("task failed")
+            raise
+
+    return wrapped
+
+
+def instantiate_list(cfg: DictConfig | None) -> list[Any]:
+    """Instantiate every ``_target_`` entry of a dict config (callbacks, loggers)."""
+    if not cfg:
+        return []
+    return [hydra.utils.instantiate(c) for c in cfg.values() if c is not None and "_target_" in c]
+
+
+def benchmark_config(cfg: DictConfig, name: str) -> DictConfig:
+    """The data config ``conf/data/<name>.yaml``, resolved against ``cfg`` (paths etc.).
+
+    Used to evaluate several benchmarks in one run without recomposing the whole config.
+    """
+    path = CONF_DIR / "data" / f"{name}.yaml"
+    if not path.is_file():
+        options = sorted(p.stem for p in (CONF_DIR / "data").glob("*.yaml"))
+        raise ValueError(f"unknown benchmark {name!r}: no {path}; options: {options}")
+    merged = OmegaConf.create(OmegaConf.to_container(cfg, resolve=False))
+    with open_dict(merged):
+        merged.data = OmegaConf.load(path)
+    # Resolve the data node in the context of the full config (${paths.data_dir} ...).
+    return OmegaConf.create(OmegaConf.to_container(merged.data, resolve=True))
+
+
+def evaluate_benchmark(
+    module: pl.LightningModule, data_cfg: DictConfig, trainer_kwargs: dict[str, Any]
+) -> tuple[dict[str, float], pl.LightningDataModule]:
+    """Run ``trainer.test`` of ``module`` on one data config; the logged ``test*/`` metrics."""
+    datamodule = hydra.utils.instantiate(data_cfg)
+    trainer = pl.Trainer(logger=False, enable_checkpointing=False, **trainer_kwargs)
+    results = trainer.test(module, datamodule=datamodule, verbose=False)
+    merged: dict[str, float] = {}
+    for r in results:
+        merged.update({k: float(v) for k, v in r.items()})
+    return merged, datamodule
+
+
+def write_results(results: dict[str, dict[str, float]], out_dir: str | Path) -> Path:
+    """Write ``{benchmark: {metric: value}}`` as ``results.json`` and ``results.md``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "results.json").write_text(json.dumps(results, indent=2, sort_keys=True))
+    columns = sorted({k for r in results.values() for k in r})
+    lines = ["| benchmark | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for bench, r in results.items():
+        cells = [f"{r[c]:.3f}" if c in r else "" for c in columns]
+        lines.append(f"| {bench} | " + " | ".join(cells) + " |")
+    table = "\n".join(lines) + "\n"
+    (out_dir / "results.md").write_text(table)
+    log.info("results:\n%s", table)
+    return out_dir / "results.json"
+
+
+def save_prediction_picture(
+    module: pl.LightningModule, datamodule: pl.LightningDataModule, out_path: str | Path
+) -> Path:
+    """Predict the first test sample and save ``left | GT | prediction | error`` as PNG.
+
+    The raw prediction is written beside it as PFM (top row first).
+    """
+    loader = datamodule.test_dataloader()
+    batch = next(iter(loader))
+    module.eval()
+    device = module.device
+    with torch.no_grad():
+        pred = module.predict_disparity(batch["left"].to(device), batch["right"].to(device))
+    pred = pred[0, 0].cpu()
+    gt, valid = batch["disp"][0, 0], batch["valid"][0, 0]
+    vmax = float(gt[valid].max()) if valid.any() else float(pred.max())
+    picture = side_by_side(
+        batch["left"][0],
+        disparity_image(gt, vmax, valid),
+        disparity_image(pred, vmax),
+        error_image(pred, gt, valid),
+    )
+    out_path = Path(out_path)
+    write_image(out_path, picture)
+    write_pfm(out_path.with_suffix(".pfm"), pred.numpy().astype(np.float32))
+    log.info("disparity picture: %s", out_path)
+    return out_path

@@ -1,0 +1,92 @@
+"""End to end: train (fast_dev_run and a few real steps), checkpoint, eval, export."""
+
+from __future__ import annotations
+
+import json
+
+import hydra
+import pytest
+import torch
+from conftest import TINY_SYNTHETIC, compose_config
+
+from icg_lightning.checkpoints import build_network, load_checkpoint
+from icg_lightning.eval import evaluate
+from icg_lightning.export import export_network
+from icg_lightning.train import train
+
+
+def test_fast_dev_run_with_icg(tmp_path, data_dir):
+    cfg = compose_config(
+        "train", ["debug=fdr", "test_benchmarks=[]", *TINY_SYNTHETIC], tmp_path, data_dir
+    )
+    metrics = train(cfg)
+    # one step ran every term of the paper's eq. 4
+    for name in ("total", "disp", "intra", "cross_soft", "cross_hard"):
+        assert torch.isfinite(torch.tensor(metrics[f"train/loss_{name}"]))
+    result = metrics["test"]["data"]
+    assert 0.0 <= result["test/bad2"] <= 100.0 and result["test/epe"] > 0
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory, data_dir):
+    """A short real run (baseline, no teacher): checkpoint, results file, pictures."""
+    root = tmp_path_factory.mktemp("run")
+    overrides = [
+        "icg=none",
+        "teacher=none",
+        "trainer.max_epochs=1",
+        "trainer.limit_train_batches=2",
+        "trainer.limit_val_batches=1",
+        "logger=csv",
+        *TINY_SYNTHETIC,
+    ]
+    cfg = compose_config("train", overrides, root, data_dir)
+    metrics = train(cfg)
+    return root, cfg, metrics
+
+
+def test_run_writes_checkpoint_results_and_pictures(trained_run):
+    root, cfg, metrics = trained_run
+    out = root / "out"
+    results = json.loads((out / "results.json").read_text())
+    assert set(results) == {"data", "motorcycle"}
+    for r in results.values():
+        assert {"test/epe", "test/bad2", "test/bad3", "test/d1"} <= set(r)
+    # the synthetic test split has occlusion masks: the paper's noc/occ split is reported
+    assert "test_noc/epe" in results["data"] and "test_occ/epe" in results["data"]
+    assert (out / "predictions" / "motorcycle.png").is_file()
+    assert (out / "checkpoints" / "last.ckpt").is_file()
+    assert metrics["val/epe"] == pytest.approx(results["data"]["test/epe"], rel=1e-4)
+
+
+def test_checkpoint_has_no_teacher_and_eval_reproduces_test(trained_run, tmp_path):
+    root, cfg, _ = trained_run
+    ckpt_path = root / "out" / "checkpoints" / "last.ckpt"
+    ckpt = load_checkpoint(ckpt_path)
+    assert ckpt["model_config"]["_target_"] == cfg.model._target_
+    assert not any(k.startswith("teacher") or k.startswith("_teacher") for k in ckpt["state_dict"])
+    eval_cfg = compose_config(
+        "eval", [f"ckpt_path={ckpt_path}", "benchmarks=[motorcycle]"], tmp_path
+    )
+    results = evaluate(eval_cfg)
+    train_results = json.loads((root / "out" / "results.json").read_text())
+    assert results["motorcycle"]["test/epe"] == pytest.approx(
+        train_results["motorcycle"]["test/epe"], rel=1e-5
+    )
+    assert json.loads((tmp_path / "out" / "results.json").read_text()) == results
+
+
+def test_export_loads_strictly_into_the_bare_baseline(trained_run, tmp_path):
+    root, cfg, _ = trained_run
+    exported = export_network(root / "out" / "checkpoints" / "last.ckpt", tmp_path / "net.pt")
+    bare = hydra.utils.instantiate(cfg.model)
+    state = torch.load(exported, weights_only=False)
+    bare.load_state_dict(state["state_dict"], strict=True)
+    assert sum(p.numel() for p in bare.parameters()) == sum(
+        p.numel() for p in build_network(load_checkpoint(exported)).parameters()
+    )
+    net = build_network(load_checkpoint(root / "out" / "checkpoints" / "last.ckpt"))
+    bare.eval()
+    x = torch.rand(1, 3, 64, 128), torch.rand(1, 3, 64, 128)
+    with torch.no_grad():
+        assert torch.equal(bare(*x)["disp"], net(*x)["disp"])
