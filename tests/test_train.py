@@ -36,7 +36,6 @@ def trained_run(tmp_path_factory, data_dir):
         "teacher=none",
         "trainer.max_epochs=1",
         "trainer.limit_train_batches=2",
-        "trainer.limit_val_batches=1",
         "logger=csv",
         *TINY_SYNTHETIC,
     ]

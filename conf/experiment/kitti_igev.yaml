@@ -2,7 +2,7 @@
 # Paper Tables 2 and 5 (IGEV-Stereo rows): fine-tune a SceneFlow IGEV on KITTI 2012 + 2015.
 #   python -m icg_lightning.train +experiment=kitti_igev init_from=PATH.ckpt data.root=/path/to/kitti
 defaults:
-  - override /data: kitti_mix
+  - override /data: kitti_mix_igev
   - override /model: igev_stereo
   - override /teacher: superpoint_superglue
   - override /icg: full

@@ -1,8 +1,8 @@
 # @package _global_
 # GwcNet-gc on SceneFlow with the full ICG method (paper Table 4, last GwcNet row; Table 1).
 #   python -m icg_lightning.train +experiment=sceneflow_gwcnet data.root=/path/to/sceneflow
-# Recipe (paper sec. 4.1): 64 epochs, Adam 1e-3 halved after epochs 20/32/40/48/56, batch 8
-# (data.batch_size is per GPU: 4 GPUs x 2 with trainer=ddp), random 256x512 crops; the paper's
+# Recipe (paper sec. 4.1): 64 epochs, Adam 1e-3 halved after epochs 20/32/40/48/56, batch 16
+# (GwcNet main.py default; data.batch_size is per GPU with trainer=ddp), random 256x512 crops; the paper's
 # teacher is SuperPoint + SuperGlue (teacher.superpoint_weights=... teacher.superglue_weights=...).
 defaults:
   - override /data: sceneflow

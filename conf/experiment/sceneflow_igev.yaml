@@ -4,7 +4,7 @@
 # Recipe: 80 epochs (the paper; the official IGEV counts 200k steps at batch 8), AdamW 2e-4,
 # one-cycle, grad clip 1.0, frozen BN, bf16; crops 320x736 with IGEV's augmentation.
 defaults:
-  - override /data: sceneflow
+  - override /data: sceneflow_igev
   - override /model: igev_stereo
   - override /teacher: superpoint_superglue
   - override /icg: full

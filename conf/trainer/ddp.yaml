@@ -1,5 +1,5 @@
-# Several GPUs on one node with DistributedDataParallel. data.batch_size is per GPU: the
-# paper's GwcNet recipe (8 pairs per step) is 4 GPUs x 2 or 2 x 4.
+# Several GPUs on one node with DistributedDataParallel. data.batch_size is per GPU: GwcNet's
+# recipe (16 pairs per step, its main.py default) is 4 GPUs x 4.
 defaults:
   - default
 accelerator: gpu

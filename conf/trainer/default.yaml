@@ -12,3 +12,7 @@ log_every_n_steps: 20
 num_sanity_val_steps: 0
 deterministic: false
 benchmark: false
+max_steps: -1
+limit_train_batches: null # null = all; an int = that many batches, a float = that fraction
+limit_val_batches: null
+limit_test_batches: null

@@ -18,6 +18,7 @@ to the module's device lazily.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -74,20 +75,26 @@ class StereoLitModule(pl.LightningModule):
                 "the ICG losses need a teacher, but teacher=none: choose a teacher "
                 "(e.g. teacher=aliked_lightglue) or icg=none"
             )
+        if teacher is not None and (self.icg is None or not self.icg.needs_teacher):
+            log.info("no ICG term needs the teacher: it is dropped and never runs")
+            teacher = None
         # A list hides the teacher from nn.Module registration (optimizer, state_dict, DDP).
         self._teacher = [teacher] if teacher is not None else []
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         if scheduler_interval not in ("epoch", "step"):
-            raise ValueError(f"scheduler_interval must be 'epoch' or 'step', got {scheduler_interval!r}")
+            raise ValueError(
+                f"scheduler_interval must be 'epoch' or 'step', got {scheduler_interval!r}"
+            )
         self.scheduler_interval = scheduler_interval
         self.eval_max_disp = eval_max_disp
         self.eval_pad_multiple = eval_pad_multiple
         self.image_log_every_n_steps = image_log_every_n_steps
         # The resolved model config, stored in checkpoints so eval/export rebuild the bare net.
         self.model_config: dict | None = None
-        self.val_metrics = DisparityMetrics(max_disp=eval_max_disp)
-        self.test_metrics = nn.ModuleDict({"all": DisparityMetrics(max_disp=eval_max_disp)})
+        # one metric per eval loader (and per pixel subset at test), created on first use
+        self.val_metrics = nn.ModuleDict()
+        self.test_metrics = nn.ModuleDict()
 
     # ------------------------------------------------------------------ teacher
     @property
@@ -102,7 +109,9 @@ class StereoLitModule(pl.LightningModule):
             return teacher(left, right)
 
     # ------------------------------------------------------------------ training
-    def compute_losses(self, batch: dict[str, Any]) -> tuple[dict[str, Tensor], dict[str, Any], dict]:
+    def compute_losses(
+        self, batch: dict[str, Any]
+    ) -> tuple[dict[str, Tensor], dict[str, Any], dict]:
         """All loss terms of one batch.
 
         Returns:
@@ -150,16 +159,30 @@ class StereoLitModule(pl.LightningModule):
         padded_r, _ = pad_to_multiple(right, self.eval_pad_multiple)
         return unpad(self.net(padded_l, padded_r)["disp"], pads)
 
-    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+    def _loader_names(self, stage: str) -> list[str] | None:
+        datamodule = getattr(self.trainer, "datamodule", None) if self._trainer else None
+        try:
+            return list(getattr(datamodule, f"{stage}_names"))
+        except (AttributeError, RuntimeError, TypeError):
+            return None
+
+    def _metric(self, store: nn.ModuleDict, key: str) -> DisparityMetrics:
+        if key not in store:
+            store[key] = DisparityMetrics(max_disp=self.eval_max_disp).to(self.device)
+        return store[key]
+
+    def validation_step(
+        self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0
+    ) -> None:
         pred = self.predict_disparity(batch["left"], batch["right"])
-        self.val_metrics.update(pred, batch["disp"], batch["valid"])
-        if batch_idx == 0:
+        self._metric(self.val_metrics, str(dataloader_idx)).update(
+            pred, batch["disp"], batch["valid"]
+        )
+        if batch_idx == 0 and dataloader_idx == 0:
             self._log_images("val", batch, pred)
 
     def on_validation_epoch_end(self) -> None:
-        for name, value in self.val_metrics.compute().items():
-            self.log(f"val/{name}", value, prog_bar=name == "epe", sync_dist=False)
-        self.val_metrics.reset()
+        self._log_epoch_metrics("val", self.val_metrics)
 
     def _test_masks(self, batch: dict[str, Any]) -> dict[str, Tensor]:
         """The pixel sets of the paper's tables: all, non-occluded, occluded."""
@@ -173,21 +196,38 @@ class StereoLitModule(pl.LightningModule):
             masks["occ"] = valid & batch["occ"]
         return masks
 
-    def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+    def test_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
         pred = self.predict_disparity(batch["left"], batch["right"])
-        for name, mask in self._test_masks(batch).items():
-            if name not in self.test_metrics:
-                self.test_metrics[name] = DisparityMetrics(max_disp=self.eval_max_disp).to(self.device)
-            self.test_metrics[name].update(pred, batch["disp"], mask)
+        for split, mask in self._test_masks(batch).items():
+            key = f"{dataloader_idx}_{split}"
+            self._metric(self.test_metrics, key).update(pred, batch["disp"], mask)
 
     def on_test_epoch_end(self) -> None:
-        for split, metric in self.test_metrics.items():
+        self._log_epoch_metrics("test", self.test_metrics)
+
+    def _log_epoch_metrics(self, stage: str, store: nn.ModuleDict) -> None:
+        """Log ``<stage>[_<split>]/<metric>``; with several loaders also per loader name.
+
+        With several loaders (e.g. KITTI 2012 and 2015 of ``kitti_mix``) the un-named value is the
+        mean over the loaders, so ``val/epe`` stays the metric a checkpoint monitors.
+        """
+        names = self._loader_names(stage)
+        per_split: dict[str, list[dict[str, Tensor]]] = {}
+        for key, metric in store.items():
             if metric.update_count == 0:
                 continue
-            prefix = "test" if split == "all" else f"test_{split}"
-            for name, value in metric.compute().items():
-                self.log(f"{prefix}/{name}", value)
+            idx, _, split = key.partition("_")
+            prefix = stage if split in ("", "all") else f"{stage}_{split}"
+            values = metric.compute()
             metric.reset()
+            per_split.setdefault(prefix, []).append(values)
+            if names is not None and len(names) > 1:
+                for name, value in values.items():
+                    self.log(f"{prefix}/{names[int(idx)]}/{name}", value)
+        for prefix, all_values in per_split.items():
+            for name in all_values[0]:
+                mean = torch.stack([v[name] for v in all_values]).mean()
+                self.log(f"{prefix}/{name}", mean, prog_bar=prefix == "val" and name == "epe")
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
         return self.predict_disparity(batch["left"], batch["right"])
@@ -205,7 +245,12 @@ class StereoLitModule(pl.LightningModule):
         if getattr(factory, "func", None) is torch.optim.lr_scheduler.OneCycleLR and not (
             "total_steps" in keywords or "epochs" in keywords
         ):
-            scheduler = factory(optimizer, total_steps=int(self.trainer.estimated_stepping_batches))
+            # OneCycleLR divides by its warm-up length (pct_start * total_steps - 1): very short
+            # runs (fast_dev_run, smoke tests) get the shortest schedule that is well defined.
+            pct_start = keywords.get("pct_start", 0.3)
+            shortest = math.ceil(2.0 / pct_start) + 1
+            total_steps = max(int(self.trainer.estimated_stepping_batches), shortest)
+            scheduler = factory(optimizer, total_steps=total_steps)
         else:
             scheduler = factory(optimizer)
         return {
@@ -229,8 +274,12 @@ class StereoLitModule(pl.LightningModule):
         vmax = float(gt[valid].max()) if valid.any() else float(pred[0].max())
         step = self.global_step
         experiment.add_image(f"{stage}/left", batch["left"][0].clamp(0, 1), step)
-        experiment.add_image(f"{stage}/gt", disparity_image(gt, vmax, valid), step, dataformats="HWC")
-        experiment.add_image(f"{stage}/pred", disparity_image(pred[0, 0], vmax), step, dataformats="HWC")
+        experiment.add_image(
+            f"{stage}/gt", disparity_image(gt, vmax, valid), step, dataformats="HWC"
+        )
+        experiment.add_image(
+            f"{stage}/pred", disparity_image(pred[0, 0], vmax), step, dataformats="HWC"
+        )
         experiment.add_image(
             f"{stage}/error", error_image(pred[0, 0], gt, valid), step, dataformats="HWC"
         )

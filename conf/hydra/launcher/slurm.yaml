@@ -1,0 +1,19 @@
+# SLURM through Hydra's submitit launcher (pip install hydra-submitit-launcher, in the dev
+# extras). One SLURM task per GPU: Lightning reads SLURM's environment and sets up DDP itself.
+#   python -m icg_lightning.train -m hydra/launcher=slurm trainer=ddp +experiment=sceneflow_gwcnet
+#   python -m icg_lightning.train -m hydra/launcher=slurm trainer=ddp_multinode \
+#       hydra.launcher.nodes=2 +experiment=sceneflow_igev
+# Each job of a sweep is one SLURM array task.
+defaults:
+  - submitit_slurm
+
+timeout_min: 4320
+nodes: ${oc.select:trainer.num_nodes,1}
+gpus_per_node: ${trainer.devices}
+tasks_per_node: ${trainer.devices}
+cpus_per_task: 8
+mem_gb: 64
+partition: null
+account: null
+array_parallelism: 8
+submitit_folder: ${hydra.sweep.dir}/.submitit/%j

@@ -1,0 +1,168 @@
+"""Every config option composes and instantiates; the names other code relies on exist."""
+
+from __future__ import annotations
+
+import hydra
+import pytest
+import torch
+from conftest import CONF_DIR, compose_config
+from omegaconf import OmegaConf
+
+from icg_lightning.module import StereoLitModule
+
+
+def options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
+
+
+def test_train_yaml_leaves_experiment_out_of_defaults():
+    defaults = OmegaConf.load(CONF_DIR / "train.yaml").defaults
+    assert not any("experiment" in (d if isinstance(d, str) else next(iter(d))) for d in defaults)
+
+
+@pytest.mark.parametrize("name", options("model"))
+def test_model_options_build_networks(tmp_path, name):
+    cfg = compose_config("train", [f"model={name}", "teacher=none", "icg=none"], tmp_path)
+    net = hydra.utils.instantiate(cfg.model)
+    assert isinstance(net, torch.nn.Module)
+    assert net.feature_stride == 4 and net.feature_channels > 0 and net.max_disp > 0
+    for method in ("features", "decode", "disparity_loss"):
+        assert callable(getattr(net, method))
+
+
+def test_paper_variants_are_at_maxdisp_192(tmp_path):
+    for name in ("gwcnet_g", "gwcnet_gc", "igev_stereo"):
+        cfg = compose_config("train", [f"model={name}"], tmp_path)
+        assert cfg.model.max_disp == 192
+
+
+@pytest.mark.parametrize("name", [o for o in options("data")])
+def test_data_options_build_datamodules(tmp_path, name):
+    cfg = compose_config("train", [f"data={name}", "data.root=/nonexistent/root"], tmp_path)
+    datamodule = hydra.utils.instantiate(cfg.data)
+    assert hasattr(datamodule, "test_dataloader")
+    if cfg.data.root is not None:
+        assert str(datamodule.root) == "/nonexistent/root"
+
+
+def test_missing_dataset_root_fails_at_setup_with_the_path(tmp_path):
+    cfg = compose_config("train", ["data=kitti15", f"data.root={tmp_path / 'nowhere'}"], tmp_path)
+    datamodule = hydra.utils.instantiate(cfg.data)
+    with pytest.raises(Exception, match="nowhere"):
+        datamodule.setup("test")
+
+
+@pytest.mark.parametrize("name", options("icg"))
+def test_icg_options(tmp_path, name):
+    cfg = compose_config("train", [f"icg={name}"], tmp_path)
+    expected = {
+        "none": None,
+        "intra": {"intra"},
+        "intra_soft": {"intra", "cross_soft"},
+        "full": {"intra", "cross_soft", "cross_hard"},
+    }[name]
+    if expected is None:
+        assert cfg.icg is None
+        return
+    icg = hydra.utils.instantiate(cfg.icg)(feature_channels=32, feature_stride=4)
+    assert set(icg.weights) == expected and icg.needs_teacher
+    if name == "full":
+        assert icg.weights == {"intra": 100.0, "cross_soft": 0.5, "cross_hard": 0.5}
+
+
+def test_icg_weight_zero_removes_the_term(tmp_path):
+    cfg = compose_config("train", ["icg=full", "icg.lambda_cross_hard=0"], tmp_path)
+    icg = hydra.utils.instantiate(cfg.icg)(feature_channels=32, feature_stride=4)
+    assert set(icg.weights) == {"intra", "cross_soft"}
+
+
+@pytest.mark.parametrize("name", options("optim"))
+def test_optim_options(tmp_path, name):
+    cfg = compose_config("train", [f"optim={name}"], tmp_path)
+    params = [torch.nn.Parameter(torch.zeros(2))]
+    optimizer = hydra.utils.instantiate(cfg.optim.optimizer)(params=params)
+    scheduler = hydra.utils.instantiate(cfg.optim.scheduler)
+    kwargs = {"total_steps": 1000} if "OneCycle" in cfg.optim.scheduler._target_ else {}
+    scheduler(optimizer, **kwargs)
+    assert cfg.optim.interval in ("epoch", "step")
+
+
+def test_paper_recipes(tmp_path):
+    gwc = compose_config("train", ["optim=gwcnet"], tmp_path).optim
+    assert gwc.optimizer.lr == 1e-3 and list(gwc.scheduler.milestones) == [20, 32, 40, 48, 56]
+    kitti = compose_config("train", ["optim=gwcnet_kitti"], tmp_path).optim
+    assert list(kitti.scheduler.milestones) == [200, 400, 600, 700, 800]
+    igev = compose_config("train", ["optim=igev"], tmp_path).optim
+    assert igev.optimizer.lr == 2e-4 and igev.scheduler.pct_start == 0.01
+
+
+@pytest.mark.parametrize("group", ["trainer", "logger", "callbacks", "debug"])
+def test_remaining_groups_compose(tmp_path, group):
+    for name in options(group):
+        cfg = compose_config("train", [f"{group}={name}"], tmp_path)
+        if group == "trainer" and name in ("default", "cpu"):
+            trainer = hydra.utils.instantiate(cfg.trainer, logger=False, enable_checkpointing=False)
+            assert trainer.max_epochs == cfg.trainer.max_epochs
+        if group in ("logger", "callbacks") and cfg.get(group):
+            for node in cfg[group].values():
+                assert hydra.utils.instantiate(node) is not None
+
+
+@pytest.mark.parametrize("name", options("experiment"))
+def test_experiments_compose(tmp_path, name):
+    cfg = compose_config("train", [f"+experiment={name}"], tmp_path)
+    assert cfg.task_name == name
+    if name.startswith("ablation_"):
+        row = name[len("ablation_") :]
+        assert (cfg.icg is None) == (row == "baseline")
+    if name == "decoder_cross":
+        assert cfg.icg.cross_layers == 4
+
+
+def test_slurm_launcher_composes(tmp_path):
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=["hydra/launcher=slurm", "trainer=ddp"], return_hydra_config=True)
+    assert "submitit" in cfg.hydra.launcher._target_
+    assert cfg.hydra.launcher.tasks_per_node == cfg.trainer.devices == 4
+
+
+def test_module_wires_net_teacher_and_heads(tmp_path):
+    cfg = compose_config("train", [], tmp_path)
+    module = hydra.utils.instantiate(cfg.module)
+    assert isinstance(module, StereoLitModule)
+    assert type(module.net).__name__ == "GwcNet" and module.icg is not None
+    assert module.teacher is not None
+    teacher_params = {id(p) for p in module.teacher.parameters()}
+    assert teacher_params and not teacher_params & {id(p) for p in module.parameters()}
+    assert not any(k.startswith("teacher") for k in module.state_dict())
+    assert all(not p.requires_grad for p in module.teacher.parameters())
+
+
+def test_baseline_never_runs_the_teacher(tmp_path):
+    class ExplodingTeacher(torch.nn.Module):
+        def forward(self, left, right):  # pragma: no cover - must not run
+            raise AssertionError("the teacher ran in baseline training")
+
+    cfg = compose_config("train", ["icg=none", "model=gwcnet_cpu"], tmp_path)
+    net = hydra.utils.instantiate(cfg.model)
+    module = StereoLitModule(net, teacher=ExplodingTeacher(), icg=None)
+    assert module.teacher is None
+    batch = {
+        "left": torch.rand(1, 3, 64, 128),
+        "right": torch.rand(1, 3, 64, 128),
+        "disp": torch.full((1, 1, 64, 128), 5.0),
+        "valid": torch.ones(1, 1, 64, 128, dtype=torch.bool),
+    }
+    losses, stats, _ = module.compute_losses(batch)
+    assert set(losses) == {"disp", "total"} and stats == {}
+    assert torch.equal(losses["total"], losses["disp"])
+
+
+def test_icg_without_teacher_is_a_clear_error(tmp_path):
+    cfg = compose_config("train", ["teacher=none", "icg=full"], tmp_path)
+    with pytest.raises(Exception, match="need a teacher"):
+        hydra.utils.instantiate(cfg.module)
