@@ -1,0 +1,3 @@
+# @package _global_
+# Baseline training without a teacher (use with icg=none).
+teacher: null
