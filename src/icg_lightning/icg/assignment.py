@@ -1,0 +1,126 @@
+"""Score matrix -> log assignment ``log P'`` ``[B, K+1, K+1]`` with a dustbin row and column.
+
+Two forms, both in log space and both masking padded keypoints:
+
+- :func:`log_sinkhorn` — SuperGlue's log-domain optimal transport with one learned dustbin score.
+  Used whenever the cross-view decoder has attention layers. Chosen over LightGlue's
+  dual-softmax + matchability because the paper's teacher (SuperGlue) produces its ``P`` this way,
+  so student and teacher share the same parameterisation: rows of ``P'`` sum to 1 over their
+  ``n+1`` entries, the dustbin row holds the unmatched mass of the right view, and eq. 3's dustbin
+  terms ``P'_{i,n+1}``, ``P'_{m+1,j}`` are exactly SuperGlue's unmatched probabilities.
+- :func:`log_dual_softmax` — a softmax over each (dustbin-augmented) row times a softmax over each
+  column. Used for the paper's 0-layer ablation ("cosine similarities ... plus a softmax layer"):
+  it is the plain softmax reading of that sentence that still yields one probability per pair and
+  dustbin entries (``P'_{i,n+1}`` from the row softmax, ``P'_{m+1,j}`` from the column softmax).
+
+Padded rows/columns come back as ``-inf`` (probability 0, as in the teacher contract), the
+dustbin-dustbin corner too (no loss reads it). Inside the iterations padded entries hold a large
+finite negative instead of ``-inf``: an all ``-inf`` logsumexp has a NaN gradient.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["augment_with_dustbins", "log_dual_softmax", "log_sinkhorn", "pair_mask"]
+
+# exp(-1e4) is 0 in float32/float64, and 1e4 is far above any score the decoders produce.
+_FILL = -1.0e4
+
+
+def pair_mask(mask_l: Tensor, mask_r: Tensor) -> Tensor:
+    """Valid entries of the augmented matrix ``[B, K+1, N+1]``: real rows/cols plus dustbins."""
+    ones = mask_l.new_ones(mask_l.shape[0], 1)
+    rows = torch.cat([mask_l, ones], dim=1)
+    cols = torch.cat([mask_r, ones], dim=1)
+    return rows[:, :, None] & cols[:, None, :]
+
+
+def augment_with_dustbins(scores: Tensor, bin_score: Tensor, valid: Tensor) -> Tensor:
+    """Append a dustbin row and column holding ``bin_score``; invalid entries get a fill value.
+
+    Args:
+        scores: ``[B, K, N]`` pair scores.
+        bin_score: scalar tensor (learned).
+        valid: ``[B, K+1, N+1]`` from :func:`pair_mask`.
+
+    Returns:
+        ``[B, K+1, N+1]``.
+    """
+    b, k, n = scores.shape
+    col = bin_score.expand(b, k, 1).to(scores.dtype)
+    row = bin_score.expand(b, 1, n + 1).to(scores.dtype)
+    augmented = torch.cat([torch.cat([scores, col], dim=2), row], dim=1)
+    return augmented.masked_fill(~valid, _FILL)
+
+
+def log_sinkhorn(
+    scores: Tensor, bin_score: Tensor, mask_l: Tensor, mask_r: Tensor, iters: int = 20
+) -> Tensor:
+    """Log-domain Sinkhorn with dustbins (SuperGlue's optimal transport), padding-aware.
+
+    Real rows get marginal 1, the dustbin row ``n`` and the dustbin column ``m`` (per image
+    counts of real keypoints), everything divided by ``m + n`` during the iterations and
+    multiplied back at the end, so that each real row and column of ``P'`` sums to ~1.
+
+    Args:
+        scores: ``[B, K, N]`` pair scores (padded entries arbitrary).
+        bin_score: scalar learned dustbin score.
+        mask_l: ``[B, K]`` bool, True for real left keypoints.
+        mask_r: ``[B, N]`` bool, True for real right keypoints.
+        iters: Sinkhorn iterations (every one is kept for backprop: memory grows with it).
+
+    Returns:
+        ``log P'`` ``[B, K+1, N+1]``, ``-inf`` on padded rows/cols and on the corner.
+    """
+    valid = pair_mask(mask_l, mask_r)
+    couplings = augment_with_dustbins(scores, bin_score, valid)
+    m = mask_l.sum(1).to(scores.dtype)
+    n = mask_r.sum(1).to(scores.dtype)
+    norm = -(m + n).clamp(min=1.0).log()
+    fill = torch.full_like(norm, _FILL)
+    # Marginals of the dustbins: n (resp. m); an empty side gives a dustbin of mass 0.
+    bin_row = torch.where(n > 0, n.clamp(min=1.0).log() + norm, fill)
+    bin_col = torch.where(m > 0, m.clamp(min=1.0).log() + norm, fill)
+    log_mu = torch.cat([torch.where(mask_l, norm[:, None], _FILL), bin_row[:, None]], dim=1)
+    log_nu = torch.cat([torch.where(mask_r, norm[:, None], _FILL), bin_col[:, None]], dim=1)
+    u = torch.zeros_like(log_mu)
+    v = torch.zeros_like(log_nu)
+    for _ in range(iters):
+        u = log_mu - torch.logsumexp(couplings + v[:, None, :], dim=2)
+        v = log_nu - torch.logsumexp(couplings + u[:, :, None], dim=1)
+    log_p = couplings + u[:, :, None] + v[:, None, :] - norm[:, None, None]
+    return _finalise(log_p, valid)
+
+
+def log_dual_softmax(scores: Tensor, bin_score: Tensor, mask_l: Tensor, mask_r: Tensor) -> Tensor:
+    """Dual softmax over the dustbin-augmented scores, padding-aware.
+
+    ``P'_ij = softmax_row(S~)_ij * softmax_col(S~)_ij`` for real pairs, ``P'_{i,n+1}`` the row
+    softmax's dustbin entry, ``P'_{m+1,j}`` the column softmax's dustbin entry.
+
+    Args:
+        scores: ``[B, K, N]`` pair scores.
+        bin_score: scalar learned dustbin score.
+        mask_l, mask_r: ``[B, K]``, ``[B, N]`` bool, True for real keypoints.
+
+    Returns:
+        ``log P'`` ``[B, K+1, N+1]``, ``-inf`` on padded rows/cols and on the corner.
+    """
+    valid = pair_mask(mask_l, mask_r)
+    augmented = augment_with_dustbins(scores, bin_score, valid)
+    by_row = augmented.log_softmax(dim=2)
+    by_col = augmented.log_softmax(dim=1)
+    k, n = scores.shape[1], scores.shape[2]
+    pairs = by_row[:, :k, :n] + by_col[:, :k, :n]
+    top = torch.cat([pairs, by_row[:, :k, n:]], dim=2)
+    log_p = torch.cat([top, by_col[:, k:, :]], dim=1)
+    return _finalise(log_p, valid)
+
+
+def _finalise(log_p: Tensor, valid: Tensor) -> Tensor:
+    """Set padded rows/cols and the dustbin corner to ``-inf`` (probability 0)."""
+    invalid = ~valid
+    invalid[:, -1, -1] = True
+    return log_p.masked_fill(invalid, float("-inf"))

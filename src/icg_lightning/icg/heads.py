@@ -1,0 +1,201 @@
+"""``ICG``: the training-only heads and losses of ICGNet, as one module for the LightningModule.
+
+``losses, stats = icg(feats_l, feats_r, teacher_out, batch)``; the LightningModule multiplies
+``losses[name]`` by ``icg.weights[name]`` and adds ``L_disp`` (paper eq. 4). A weight of 0
+removes its term: ``lambda_intra = 0`` builds no intra decoder; both cross weights 0 build no
+cross decoder. Nothing here runs at test time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from ..models import unary_features
+from .cross import CrossDecoder
+from .intra import IntraDecoder, check_resolution, intra_loss
+from .losses import cross_hard_loss, cross_soft_loss, match_precision
+from .matching import batched_ground_truth
+
+__all__ = ["ICG"]
+
+_TEACHER_KEYS_CROSS = ("keypoints_l", "keypoints_r", "kp_mask_l", "kp_mask_r", "assignment")
+
+
+class ICG(nn.Module):
+    """Intra-view decoder + cross-view decoder + the three ICG losses.
+
+    Args:
+        feature_channels: channels ``C`` of the network's stride-4 unary features.
+        feature_stride: stride of those features (4 for GwcNet and IGEV).
+        intra_layers: bottleneck blocks of ``D_intra`` (paper 2; ablation 1, 2, 4).
+        cross_layers: self+cross attention layer pairs of ``D_cross`` (paper 4; ablation 0, 4, 6).
+        lambda_intra, lambda_cross_soft, lambda_cross_hard: loss weights (paper 100, 0.5, 0.5).
+        descriptor_dim: width of ``D_cross`` (128: a lighter decoder than SuperGlue's 256 keeps
+            the learning in the backbone — the paper's own reading of its decoder ablation — and
+            keeps CPU training affordable).
+        num_heads: attention heads of ``D_cross``.
+        sinkhorn_iters: Sinkhorn iterations of ``D_cross``.
+        use_scores: feed teacher keypoint scores to the keypoint encoder.
+        match_tol, unmatched_tol: ground-truth matching tolerances in input pixels.
+        dense_gt: GT density for unmatched-right labels; ``None`` derives it per image.
+        focal_alpha, focal_gamma: focal-loss parameters of ``L_intra``.
+    """
+
+    def __init__(
+        self,
+        feature_channels: int,
+        feature_stride: int = 4,
+        intra_layers: int = 2,
+        cross_layers: int = 4,
+        lambda_intra: float = 100.0,
+        lambda_cross_soft: float = 0.5,
+        lambda_cross_hard: float = 0.5,
+        descriptor_dim: int = 128,
+        num_heads: int = 4,
+        sinkhorn_iters: int = 20,
+        use_scores: bool = True,
+        match_tol: float = 2.0,
+        unmatched_tol: float = 5.0,
+        dense_gt: bool | None = None,
+        focal_alpha: float = 0.25,
+        focal_gamma: float = 2.0,
+    ) -> None:
+        super().__init__()
+        for name, value in (
+            ("lambda_intra", lambda_intra),
+            ("lambda_cross_soft", lambda_cross_soft),
+            ("lambda_cross_hard", lambda_cross_hard),
+        ):
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        self.feature_stride = feature_stride
+        self.match_tol, self.unmatched_tol, self.dense_gt = match_tol, unmatched_tol, dense_gt
+        self.focal_alpha, self.focal_gamma = focal_alpha, focal_gamma
+        candidates = {
+            "intra": lambda_intra,
+            "cross_soft": lambda_cross_soft,
+            "cross_hard": lambda_cross_hard,
+        }
+        self.weights: dict[str, float] = {k: float(v) for k, v in candidates.items() if v > 0}
+        self.intra = (
+            IntraDecoder(feature_channels, intra_layers, feature_stride)
+            if "intra" in self.weights
+            else None
+        )
+        needs_cross = "cross_soft" in self.weights or "cross_hard" in self.weights
+        self.cross = (
+            CrossDecoder(
+                feature_channels,
+                cross_layers,
+                descriptor_dim,
+                num_heads,
+                sinkhorn_iters,
+                use_scores,
+            )
+            if needs_cross
+            else None
+        )
+
+    @property
+    def needs_teacher(self) -> bool:
+        """True iff some term is enabled (every term reads the teacher's output)."""
+        return bool(self.weights)
+
+    def forward(
+        self,
+        feats_l: Tensor | Mapping[str, Tensor],
+        feats_r: Tensor | Mapping[str, Tensor],
+        teacher_out: Mapping[str, Tensor],
+        batch: Mapping[str, Any],
+    ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """Unweighted losses of the enabled terms and detached statistics.
+
+        Args:
+            feats_l, feats_r: unary features ``[B, C, H/4, W/4]`` (or ``net.features`` dicts).
+            teacher_out: the teacher contract (``keypoints_l/r [B,K,2]``, ``kp_mask_l/r [B,K]``,
+                ``scores_l/r [B,K]``, ``interest_l/r [B,1,H,W]``, ``assignment [B,K+1,K+1]``).
+            batch: the training batch; ``disp`` ``[B,1,H,W]``, ``valid``, optional ``occ``.
+
+        Returns:
+            ``losses`` (subset of ``intra``, ``cross_soft``, ``cross_hard``; scalars with grad) and
+            ``stats`` (0-dim detached tensors: ``keypoints``, ``gt_matches``, ``gt_unmatched_l``,
+            ``gt_unmatched_r`` per image, ``student_precision``/``student_recall`` and
+            ``teacher_precision``/``teacher_recall`` of mutual-argmax matches against the GT).
+        """
+        f_l, f_r = unary_features(feats_l), unary_features(feats_r)
+        losses: dict[str, Tensor] = {}
+        stats: dict[str, Tensor] = {}
+        if self.intra is not None:
+            check_resolution(f_l, teacher_out["interest_l"], self.feature_stride)
+            logits_l, logits_r = self.intra(f_l), self.intra(f_r)
+            losses["intra"] = intra_loss(
+                logits_l,
+                logits_r,
+                teacher_out["interest_l"],
+                teacher_out["interest_r"],
+                self.focal_alpha,
+                self.focal_gamma,
+            )
+        if self.cross is not None:
+            missing = [key for key in _TEACHER_KEYS_CROSS if key not in teacher_out]
+            if missing:
+                raise KeyError(f"the cross-view losses need teacher outputs {missing}")
+            kpts_l, kpts_r = teacher_out["keypoints_l"], teacher_out["keypoints_r"]
+            mask_l, mask_r = teacher_out["kp_mask_l"].bool(), teacher_out["kp_mask_r"].bool()
+            log_p = self.cross(
+                f_l,
+                f_r,
+                kpts_l,
+                kpts_r,
+                mask_l,
+                mask_r,
+                self.feature_stride,
+                teacher_out.get("scores_l"),
+                teacher_out.get("scores_r"),
+            )
+            with torch.no_grad():
+                target = batched_ground_truth(
+                    kpts_l,
+                    kpts_r,
+                    mask_l,
+                    mask_r,
+                    batch["disp"],
+                    batch["valid"],
+                    batch.get("occ"),
+                    match_tol=self.match_tol,
+                    unmatched_tol=self.unmatched_tol,
+                    dense=self.dense_gt,
+                )
+            if "cross_soft" in self.weights:
+                reference = teacher_out["assignment"]
+                losses["cross_soft"] = cross_soft_loss(log_p, reference, mask_l, mask_r)
+            if "cross_hard" in self.weights:
+                losses["cross_hard"] = cross_hard_loss(log_p, target)
+            stats.update(
+                self._match_stats(log_p, teacher_out["assignment"], target, mask_l, mask_r)
+            )
+        return losses, stats
+
+    @staticmethod
+    @torch.no_grad()
+    def _match_stats(
+        log_p: Tensor, reference: Tensor, target: Tensor, mask_l: Tensor, mask_r: Tensor
+    ) -> dict[str, Tensor]:
+        """Per-image keypoint / label counts and student / teacher match precision."""
+        b = target.shape[0]
+        student_p, student_r = match_precision(log_p.detach(), target, mask_l, mask_r)
+        teacher_p, teacher_r = match_precision(reference, target, mask_l, mask_r)
+        return {
+            "keypoints": (mask_l.sum() + mask_r.sum()).float() / (2 * b),
+            "gt_matches": target[:, :-1, :-1].sum().float() / b,
+            "gt_unmatched_l": target[:, :-1, -1].sum().float() / b,
+            "gt_unmatched_r": target[:, -1, :-1].sum().float() / b,
+            "student_precision": student_p,
+            "student_recall": student_r,
+            "teacher_precision": teacher_p,
+            "teacher_recall": teacher_r,
+        }

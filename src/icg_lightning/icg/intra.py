@@ -1,0 +1,145 @@
+"""Intra-view decoder ``D_intra`` and the intra-view focal loss (paper section 3.1).
+
+The decoder reads the stride-``s`` unary features of one view and predicts interest-point logits
+at input resolution; the teacher's interest map ``M`` (1 at its NMS keypoints, 0 elsewhere) is the
+target. The paper only says "a stack of two bottleneck convolutional blocks"; the block used here
+is the ResNet bottleneck (1x1 reduce to C/4, 3x3, 1x1 expand, identity shortcut), because that is
+what "bottleneck block" means in the stereo backbones this head is attached to. The head after it
+follows SuperPoint's detector head: one 1x1 convolution to ``s*s`` logits per cell, rearranged to
+full resolution by a pixel shuffle (SuperPoint's extra "no interest point" dustbin channel is not
+needed with a per-pixel sigmoid).
+"""
+
+from __future__ import annotations
+
+import math
+
+from kornia.losses import binary_focal_loss_with_logits
+from torch import Tensor, nn
+
+__all__ = ["Bottleneck", "IntraDecoder", "check_resolution", "focal_loss", "intra_loss"]
+
+
+class Bottleneck(nn.Module):
+    """ResNet bottleneck block at constant width: ``x + f(x)``, then ReLU.
+
+    Args:
+        channels: input and output channels ``C``.
+        mid_channels: width of the 3x3 convolution (default ``max(C // 4, 16)``).
+
+    Shape:
+        ``[B, C, h, w] -> [B, C, h, w]``.
+    """
+
+    def __init__(self, channels: int, mid_channels: int | None = None) -> None:
+        super().__init__()
+        mid = mid_channels or max(channels // 4, 16)
+        self.body = nn.Sequential(
+            nn.Conv2d(channels, mid, 1, bias=False),
+            nn.BatchNorm2d(mid),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(mid, mid, 3, padding=1, bias=False),
+            nn.BatchNorm2d(mid),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(mid, channels, 1, bias=False),
+            nn.BatchNorm2d(channels),
+        )
+        self.act = nn.ReLU(inplace=True)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.act(x + self.body(x))
+
+
+class IntraDecoder(nn.Module):
+    """``D_intra``: bottleneck blocks on the unary features, then full-resolution interest logits.
+
+    Args:
+        in_channels: channels ``C`` of the unary features.
+        num_layers: number of stacked bottleneck blocks (paper: 2; ablation 1, 2, 4). 0 is allowed
+            and leaves only the linear head.
+        feature_stride: stride ``s`` of the features with respect to the input image.
+        prior: initial interest probability; the head's bias is set to ``log(prior / (1 - prior))``
+            as in the focal-loss paper, so that the many negatives do not swamp the first steps.
+
+    Shape:
+        ``[B, C, H/s, W/s] -> [B, 1, H, W]`` logits.
+    """
+
+    def __init__(
+        self, in_channels: int, num_layers: int = 2, feature_stride: int = 4, prior: float = 0.01
+    ) -> None:
+        super().__init__()
+        if num_layers < 0:
+            raise ValueError(f"intra_layers must be >= 0, got {num_layers}")
+        if feature_stride < 1:
+            raise ValueError(f"feature_stride must be >= 1, got {feature_stride}")
+        self.feature_stride = feature_stride
+        self.blocks = nn.Sequential(*[Bottleneck(in_channels) for _ in range(num_layers)])
+        self.head = nn.Conv2d(in_channels, feature_stride * feature_stride, 1)
+        nn.init.constant_(self.head.bias, math.log(prior / (1.0 - prior)))
+        self.shuffle = nn.PixelShuffle(feature_stride)
+
+    def forward(self, feats: Tensor) -> Tensor:
+        """Interest logits ``[B, 1, H, W]`` from features ``[B, C, H/s, W/s]``."""
+        return self.shuffle(self.head(self.blocks(feats)))
+
+
+def focal_loss(logits: Tensor, target: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
+    """Binary focal loss on logits, averaged over every pixel (Lin et al. 2017).
+
+    ``FL = -alpha_t (1 - p_t)^gamma log(p_t)`` with ``alpha_t = alpha`` on positives (target 1)
+    and ``1 - alpha`` on negatives. This is kornia's ``binary_focal_loss_with_logits`` convention
+    (and torchvision's ``sigmoid_focal_loss``): with the default 0.25 the rare positives get the
+    SMALLER weight, as in RetinaNet, because the ``(1 - p_t)^gamma`` factor already down-weights the
+    easy negatives.
+
+    Args:
+        logits: ``[B, 1, H, W]`` raw scores.
+        target: ``[B, 1, H, W]`` in ``[0, 1]`` (the teacher's interest map).
+        alpha: weight of the positive term.
+        gamma: focusing exponent.
+
+    Returns:
+        Scalar mean over ``B*H*W``.
+    """
+    if logits.shape != target.shape:
+        raise ValueError(
+            f"interest logits and map must have the same shape, got {tuple(logits.shape)} "
+            f"and {tuple(target.shape)}"
+        )
+    return binary_focal_loss_with_logits(
+        logits, target.to(logits.dtype), alpha=alpha, gamma=gamma, reduction="mean"
+    )
+
+
+def intra_loss(
+    logits_l: Tensor,
+    logits_r: Tensor,
+    interest_l: Tensor,
+    interest_r: Tensor,
+    alpha: float = 0.25,
+    gamma: float = 2.0,
+) -> Tensor:
+    """``L_intra = 0.5 FL(M'_l, M_l) + 0.5 FL(M'_r, M_r)`` (paper eq. 1).
+
+    Args:
+        logits_l, logits_r: predicted interest logits ``M'`` ``[B, 1, H, W]``.
+        interest_l, interest_r: the teacher's interest maps ``M`` ``[B, 1, H, W]``.
+        alpha, gamma: focal-loss parameters (see :func:`focal_loss`).
+
+    Returns:
+        Scalar loss.
+    """
+    left = focal_loss(logits_l, interest_l, alpha, gamma)
+    right = focal_loss(logits_r, interest_r, alpha, gamma)
+    return 0.5 * left + 0.5 * right
+
+
+def check_resolution(feats: Tensor, interest: Tensor, stride: int) -> None:
+    """Raise if ``interest`` is not exactly ``stride`` times the feature resolution."""
+    expected = (feats.shape[-2] * stride, feats.shape[-1] * stride)
+    if tuple(interest.shape[-2:]) != expected:
+        raise ValueError(
+            f"interest map is {tuple(interest.shape[-2:])} but features {tuple(feats.shape[-2:])} "
+            f"at stride {stride} give {expected}; crop or pad inputs to a multiple of {stride}"
+        )

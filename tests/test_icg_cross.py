@@ -1,0 +1,111 @@
+"""D_cross: descriptor sampling, assignment layouts, masking, layer counts."""
+
+import pytest
+import torch
+from torch.autograd import gradcheck
+
+from icg_lightning.icg import CrossDecoder, sample_descriptors
+from icg_lightning.icg.assignment import log_dual_softmax, log_sinkhorn
+
+torch.set_num_threads(2)
+
+
+def test_sampling_hits_cell_centres_and_interpolates():
+    feats = torch.arange(8.0).view(1, 1, 2, 4)  # stride 4: image 8 x 16
+    # cell (u=1, v=0) centre is at x = 4*1 + 1.5, y = 1.5; halfway to cell 2 is x = 7.5.
+    kpts = torch.tensor([[[5.5, 1.5], [7.5, 1.5], [5.5, 3.5], [0.0, 0.0]]])
+    out = sample_descriptors(feats, kpts, 4)
+    assert out.shape == (1, 4, 1)
+    # border padding: left of the first centre stays at the first value
+    assert out[0, :, 0].tolist() == pytest.approx([1.0, 1.5, 3.0, 0.0])
+
+
+def test_sampling_gradcheck_float64():
+    feats = torch.randn(1, 3, 3, 4, dtype=torch.float64, requires_grad=True)
+    kpts = torch.tensor([[[1.3, 2.2], [9.9, 6.1], [14.0, 0.4]]], dtype=torch.float64)
+    assert gradcheck(lambda f: sample_descriptors(f, kpts, 4), (feats,))
+
+
+def _inputs(b=2, k=6, n=5, c=8, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    feats_l = torch.randn(b, c, 4, 8, generator=gen)
+    feats_r = torch.randn(b, c, 4, 8, generator=gen)
+    kl = torch.rand(b, k, 2, generator=gen) * torch.tensor([31.0, 15.0])
+    kr = torch.rand(b, n, 2, generator=gen) * torch.tensor([31.0, 15.0])
+    ml = torch.ones(b, k, dtype=torch.bool)
+    mr = torch.ones(b, n, dtype=torch.bool)
+    ml[1, 4:] = False
+    mr[1, 3:] = False
+    sl, sr = torch.rand(b, k, generator=gen), torch.rand(b, n, generator=gen)
+    return feats_l, feats_r, kl, kr, ml, mr, sl, sr
+
+
+@pytest.mark.parametrize("layers", [0, 4, 6])
+def test_shapes_masking_and_row_sums(layers):
+    dec = CrossDecoder(8, layers, dim=16, num_heads=2)
+    fl, fr, kl, kr, ml, mr, sl, sr = _inputs()
+    log_p = dec(fl, fr, kl, kr, ml, mr, 4, sl, sr)
+    assert log_p.shape == (2, 7, 6)
+    assert torch.isinf(log_p[1, 4:6]).all() and torch.isinf(log_p[1, :, 3:5]).all()
+    assert torch.isinf(log_p[:, -1, -1]).all()
+    valid = torch.isfinite(log_p)
+    assert valid[0, :6].all() and valid[1, :4, [0, 1, 2, 5]].all()
+    if layers:  # Sinkhorn: every real row sums to 1 over its n + 1 entries
+        rows = log_p[1, :4].exp().sum(-1)
+        assert torch.allclose(rows, torch.ones(4), atol=1e-3)
+
+
+def test_layer_counts_and_parameters():
+    dec0 = CrossDecoder(320, 0)
+    assert sum(p.numel() for p in dec0.parameters()) == 2  # temperature and dustbin score
+    dec4, dec6 = CrossDecoder(320, 4), CrossDecoder(320, 6)
+    assert len(dec4.self_blocks) == len(dec4.cross_blocks) == 4
+    d = 128
+    block = (d * d + d) + (d * 2 * d + 2 * d) + (d * d + d) + (2 * d * 2 * d + 2 * d)
+    block += 2 * 2 * d + (2 * d * d + d)  # LayerNorm + last linear
+    delta = sum(p.numel() for p in dec6.parameters()) - sum(p.numel() for p in dec4.parameters())
+    assert delta == 2 * 2 * block
+    assert sum(p.numel() for p in dec4.parameters()) == 1390977
+
+
+def test_padded_keypoints_do_not_change_real_entries():
+    dec = CrossDecoder(8, 2, dim=16, num_heads=2).eval()
+    fl, fr, kl, kr, ml, mr, sl, sr = _inputs()
+    base = dec(
+        fl[1:], fr[1:], kl[1:, :4], kr[1:, :3], ml[1:, :4], mr[1:, :3], 4, sl[1:, :4], sr[1:, :3]
+    )
+    padded = dec(fl[1:], fr[1:], kl[1:], kr[1:], ml[1:], mr[1:], 4, sl[1:], sr[1:])
+    rows = [0, 1, 2, 3, 6]
+    cols = [0, 1, 2, 5]
+    assert torch.allclose(padded[0][rows][:, cols][:-1], base[0][:-1], atol=1e-5)
+    assert torch.allclose(padded[0][6, [0, 1, 2]], base[0][4, :3], atol=1e-5)
+
+
+def test_empty_side_sends_everything_to_the_dustbin():
+    scores = torch.zeros(1, 3, 2)
+    mask_l = torch.ones(1, 3, dtype=torch.bool)
+    mask_r = torch.zeros(1, 2, dtype=torch.bool)
+    log_p = log_sinkhorn(scores, torch.tensor(0.0), mask_l, mask_r, iters=5)
+    assert torch.allclose(log_p[0, :3, 2].exp(), torch.ones(3))
+    assert torch.isinf(log_p[0, :, :2]).all()
+
+
+def test_dual_softmax_hand_computed():
+    # m = 1, n = 1, score s = ln 2, bin score 0: row softmax over [2, 1] / 3, same for column.
+    scores = torch.tensor([[[torch.log(torch.tensor(2.0))]]])
+    ones = torch.ones(1, 1, dtype=torch.bool)
+    p = log_dual_softmax(scores, torch.tensor(0.0), ones, ones).exp()[0]
+    assert p[0, 0].item() == pytest.approx(4 / 9)
+    assert p[0, 1].item() == pytest.approx(1 / 3) and p[1, 0].item() == pytest.approx(1 / 3)
+    assert p[1, 1].item() == 0.0
+
+
+def test_gradients_reach_both_feature_maps():
+    dec = CrossDecoder(8, 1, dim=16, num_heads=2)
+    fl, fr, kl, kr, ml, mr, sl, sr = _inputs()
+    fl.requires_grad_(True)
+    fr.requires_grad_(True)
+    log_p = dec(fl, fr, kl, kr, ml, mr, 4, sl, sr)
+    log_p[0, :6, :5].sum().backward()
+    assert fl.grad[0].abs().sum() > 0 and fr.grad[0].abs().sum() > 0
+    assert torch.isfinite(fl.grad).all()

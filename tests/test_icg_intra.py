@@ -1,0 +1,77 @@
+"""D_intra and L_intra: hand-computed focal loss, shapes, parameter counts."""
+
+import math
+
+import pytest
+import torch
+
+from icg_lightning.icg import IntraDecoder, focal_loss, intra_loss
+from icg_lightning.icg.intra import check_resolution
+
+torch.set_num_threads(2)
+
+
+def _focal(p_t: float, alpha_t: float) -> float:
+    return -alpha_t * (1 - p_t) ** 2 * math.log(p_t)
+
+
+def test_focal_loss_matches_hand_computed_2x2():
+    ln3 = math.log(3.0)
+    logits = torch.tensor([[[[0.0, ln3], [-ln3, ln3]]]])
+    target = torch.tensor([[[[1.0, 0.0], [0.0, 1.0]]]])
+    # sigmoid: 0.5, 0.75, 0.25, 0.75; alpha_t is 0.25 on positives, 0.75 on negatives.
+    expected = (
+        _focal(0.5, 0.25) + _focal(0.25, 0.75) + _focal(0.75, 0.75) + _focal(0.75, 0.25)
+    ) / 4
+    assert expected == pytest.approx(0.161536, abs=1e-6)
+    assert focal_loss(logits, target).item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_intra_loss_is_the_mean_of_both_views():
+    logits_l = torch.zeros(1, 1, 2, 2)
+    logits_r = torch.full((1, 1, 2, 2), 2.0)
+    m_l = torch.tensor([[[[1.0, 0.0], [0.0, 0.0]]]])
+    m_r = torch.ones(1, 1, 2, 2)
+    left = (_focal(0.5, 0.25) + 3 * _focal(0.5, 0.75)) / 4
+    p = 1 / (1 + math.exp(-2.0))
+    right = _focal(p, 0.25)
+    got = intra_loss(logits_l, logits_r, m_l, m_r)
+    assert got.item() == pytest.approx(0.5 * left + 0.5 * right, rel=1e-6)
+
+
+def test_focal_loss_shape_mismatch_names_shapes():
+    with pytest.raises(ValueError, match=r"\(1, 1, 4, 4\) and \(1, 1, 2, 2\)"):
+        focal_loss(torch.zeros(1, 1, 4, 4), torch.zeros(1, 1, 2, 2))
+
+
+@pytest.mark.parametrize("layers", [1, 2, 4])
+@pytest.mark.parametrize("stride", [4, 2])
+def test_decoder_predicts_at_input_resolution(layers, stride):
+    dec = IntraDecoder(24, layers, stride)
+    out = dec(torch.randn(2, 24, 3, 5))
+    assert out.shape == (2, 1, 3 * stride, 5 * stride)
+
+
+def test_decoder_parameter_count_and_prior():
+    c, mid = 320, 80
+    block = c * mid + mid + mid + 9 * mid * mid + 2 * mid + mid * c + 2 * c  # convs + BN affine
+    head = c * 16 + 16
+    assert sum(p.numel() for p in IntraDecoder(c, 2, 4).parameters()) == 2 * block + head == 224656
+    assert sum(p.numel() for p in IntraDecoder(96, 2, 4).parameters()) == 21712
+    dec = IntraDecoder(8, 0, 4).eval()
+    prob = torch.sigmoid(dec(torch.zeros(1, 8, 2, 2)))
+    assert torch.allclose(prob, torch.full_like(prob, 0.01))
+
+
+def test_pixel_shuffle_places_cell_channels_row_major():
+    dec = IntraDecoder(16, 0, 2)
+    with torch.no_grad():
+        dec.head.weight.zero_()
+        dec.head.bias.copy_(torch.tensor([1.0, 2.0, 3.0, 4.0]))
+    out = dec(torch.zeros(1, 16, 1, 1))
+    assert out[0, 0].tolist() == [[1.0, 2.0], [3.0, 4.0]]
+
+
+def test_resolution_check_message():
+    with pytest.raises(ValueError, match=r"interest map is \(30, 64\).*give \(32, 64\)"):
+        check_resolution(torch.zeros(1, 4, 8, 16), torch.zeros(1, 1, 30, 64), 4)

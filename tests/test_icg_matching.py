@@ -1,0 +1,136 @@
+"""Ground-truth matches from disparity on hand-built pairs, and the batched form."""
+
+import pytest
+import torch
+
+from icg_lightning.icg import batched_ground_truth, ground_truth_matches, target_to_indices
+
+torch.set_num_threads(2)
+
+H, W = 20, 40
+
+
+def _scene(d=5.0):
+    disp = torch.full((H, W), d)
+    valid = torch.ones(H, W, dtype=torch.bool)
+    return disp, valid
+
+
+def _lists(result):
+    matches, ul, ur = result
+    return matches.tolist(), ul.tolist(), ur.tolist()
+
+
+def test_constant_disparity_gives_exact_matches_with_permuted_right_list():
+    disp, valid = _scene(5.0)
+    kl = torch.tensor([[10.0, 5.0], [20.0, 8.0], [30.0, 12.0]])
+    kr = kl[[2, 0, 1]] - torch.tensor([5.0, 0.0])
+    assert _lists(ground_truth_matches(kl, kr, disp, valid)) == ([[0, 1], [1, 2], [2, 0]], [], [])
+
+
+def test_disparity_is_read_at_the_nearest_pixel():
+    disp, valid = _scene(5.0)
+    disp[:, 11:] = 9.0  # a depth edge between columns 10 and 11
+    # x = 10.4 rounds to column 10 (d = 5); bilinear would give 6.6 and miss.
+    kl = torch.tensor([[10.4, 5.0]])
+    kr = torch.tensor([[5.4, 5.0]])
+    assert _lists(ground_truth_matches(kl, kr, disp, valid)) == ([[0, 0]], [], [])
+
+
+def test_occluded_left_point_is_unmatched_and_its_partner_unreached():
+    disp, valid = _scene(5.0)
+    occ = torch.zeros(H, W, dtype=torch.bool)
+    occ[8, 20] = True
+    kl = torch.tensor([[10.0, 5.0], [20.0, 8.0]])
+    kr = kl - torch.tensor([5.0, 0.0])
+    assert _lists(ground_truth_matches(kl, kr, disp, valid, occ)) == ([[0, 0]], [1], [1])
+
+
+def test_warp_leaving_the_image_is_unmatched_left():
+    disp, valid = _scene(5.0)
+    kl = torch.tensor([[3.0, 5.0], [4.6, 6.0], [20.0, 8.0]])  # 3 - 5 = -2 and 4.6 - 5 = -0.4
+    kr = torch.tensor([[15.0, 8.0], [0.0, 6.0]])
+    matches, ul, ur = _lists(ground_truth_matches(kl, kr, disp, valid))
+    assert matches == [[1, 1], [2, 0]] and ul == [0] and ur == []
+
+
+def test_unreached_right_point_is_unmatched_only_with_dense_gt():
+    disp, valid = _scene(5.0)
+    kl = torch.tensor([[10.0, 5.0]])
+    kr = torch.tensor([[5.0, 5.0], [30.0, 15.0]])
+    assert _lists(ground_truth_matches(kl, kr, disp, valid)) == ([[0, 0]], [], [1])
+    # Sparse GT (KITTI-like): only a few pixels carry a label, derived density < 0.9.
+    sparse = torch.zeros(H, W, dtype=torch.bool)
+    sparse[::3, ::2] = True
+    sparse[5, 10] = True
+    assert _lists(ground_truth_matches(kl, kr, disp, sparse)) == ([[0, 0]], [], [])
+    # The explicit flag wins over the derived density.
+    assert _lists(ground_truth_matches(kl, kr, disp, sparse, dense=True)) == ([[0, 0]], [], [1])
+
+
+def test_between_tolerances_and_invalid_gt_are_ignored():
+    disp, valid = _scene(5.0)
+    valid[12, 30] = False
+    kl = torch.tensor([[10.0, 5.0], [20.0, 8.0], [30.0, 12.0]])
+    # left 0: 3 px off (between 2 and 5: ignored); left 1: 7 px off (unmatched); left 2: no GT.
+    kr = torch.tensor([[8.0, 5.0], [15.0, 15.0], [25.0, 12.0]])
+    matches, ul, ur = _lists(ground_truth_matches(kl, kr, disp, valid))
+    assert matches == [] and ul == [1]
+    # right 0 is reached by left 0 (3 <= 5) -> ignored; right 1 is reached by nobody;
+    # right 2 would pair with the unlabelled left 2 -> nobody reaches it either.
+    assert ur == [1, 2]
+
+
+def test_mutual_nearest_only():
+    disp, valid = _scene(5.0)
+    # Both left points warp within 2 px of right 0; only the nearer one is its match.
+    kl = torch.tensor([[10.0, 5.0], [11.5, 5.0]])
+    kr = torch.tensor([[5.2, 5.0]])
+    assert _lists(ground_truth_matches(kl, kr, disp, valid)) == ([[0, 0]], [], [])
+
+
+def test_tolerance_order_is_checked():
+    disp, valid = _scene()
+    with pytest.raises(ValueError, match="match_tol 3.0 must not exceed unmatched_tol 1.0"):
+        ground_truth_matches(torch.zeros(1, 2), torch.zeros(1, 2), disp, valid, None, 3.0, 1.0)
+
+
+def test_empty_keypoint_lists():
+    disp, valid = _scene()
+    kl = torch.tensor([[10.0, 5.0]])
+    none = torch.zeros(0, 2)
+    assert _lists(ground_truth_matches(kl, none, disp, valid)) == ([], [0], [])
+    assert _lists(ground_truth_matches(none, kl, disp, valid)) == ([], [], [0])
+
+
+def test_batched_form_equals_per_pair_form_with_padding():
+    gen = torch.Generator().manual_seed(3)
+    b, k = 3, 40
+    disp = torch.rand(b, 1, H, W, generator=gen) * 8
+    valid = torch.rand(b, 1, H, W, generator=gen) > 0.05
+    valid[2] = torch.rand(1, H, W, generator=gen) > 0.7  # a sparse image
+    occ = torch.rand(b, 1, H, W, generator=gen) > 0.9
+    kl = torch.rand(b, k, 2, generator=gen) * torch.tensor([W - 1.0, H - 1.0])
+    kr = kl.clone()
+    for i in range(b):
+        rows = (kl[i, :, 1] + 0.5).floor().long()
+        cols = (kl[i, :, 0] + 0.5).floor().long()
+        kr[i, :, 0] -= disp[i, 0, rows, cols]
+    kr = kr[:, torch.randperm(k, generator=gen)] + torch.randn(b, k, 2, generator=gen)
+    counts_l, counts_r = [40, 25, 31], [33, 40, 12]
+    mask_l = torch.arange(k)[None] < torch.tensor(counts_l)[:, None]
+    mask_r = torch.arange(k)[None] < torch.tensor(counts_r)[:, None]
+    # Garbage at padded positions must not matter.
+    kl = torch.where(mask_l[..., None], kl, torch.tensor([5.0, 5.0]))
+    kr = torch.where(mask_r[..., None], kr, torch.tensor([0.0, 5.0]))
+    target = batched_ground_truth(kl, kr, mask_l, mask_r, disp, valid, occ)
+    assert target.shape == (b, k + 1, k + 1)
+    total = 0
+    for i in range(b):
+        ml, mr = counts_l[i], counts_r[i]
+        single = ground_truth_matches(kl[i, :ml], kr[i, :mr], disp[i, 0], valid[i, 0], occ[i, 0])
+        padded = target_to_indices(target[i])
+        for a, c in zip(single, padded):
+            assert torch.equal(a, c)
+        total += len(single[0])
+    assert total > 20  # the random scene does produce matches
