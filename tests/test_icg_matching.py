@@ -134,3 +134,29 @@ def test_batched_form_equals_per_pair_form_with_padding():
             assert torch.equal(a, c)
         total += len(single[0])
     assert total > 20  # the random scene does produce matches
+
+
+def test_recorded_vertical_shift_of_the_right_view_is_followed():
+    # IGEV's y-jitter moves the right image 3 rows down: left (x, y) is seen at (x - d, y + 3).
+    disp, valid = _scene(5.0)
+    kl = torch.tensor([[10.0, 5.0], [20.0, 9.0], [30.0, 13.0]])
+    kr = kl - torch.tensor([5.0, -3.0])
+    assert _lists(ground_truth_matches(kl, kr, disp, valid, right_shift_y=3.0, dense=False)) == (
+        [[0, 0], [1, 1], [2, 2]],
+        [],
+        [],
+    )
+    # ignoring the shift leaves every pair 3 px apart, beyond match_tol (2 px): no match
+    matches, _, _ = ground_truth_matches(kl, kr, disp, valid, dense=False)
+    assert matches.numel() == 0
+    batched = batched_ground_truth(
+        kl[None].repeat(2, 1, 1),
+        kr[None].repeat(2, 1, 1),
+        torch.ones(2, 3, dtype=torch.bool),
+        torch.ones(2, 3, dtype=torch.bool),
+        disp[None].repeat(2, 1, 1),
+        valid[None].repeat(2, 1, 1),
+        right_shift_y=torch.tensor([3.0, 0.0]),
+        dense=False,
+    )
+    assert batched[0, :3, :3].diagonal().all() and not batched[1, :3, :3].any()

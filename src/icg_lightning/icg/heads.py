@@ -169,6 +169,7 @@ class ICG(nn.Module):
                     match_tol=self.match_tol,
                     unmatched_tol=self.unmatched_tol,
                     dense=self.dense_gt,
+                    right_shift_y=(batch.get("meta") or {}).get("right_shift_y"),
                 )
             if "cross_soft" in self.weights:
                 reference = teacher_out["assignment"]

@@ -42,6 +42,7 @@ def ground_truth_matches(
     unmatched_tol: float = 5.0,
     dense: bool | None = None,
     dense_threshold: float = 0.9,
+    right_shift_y: float = 0.0,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Matches and unmatched keypoints of ONE pair (rules in the module docstring).
 
@@ -55,6 +56,8 @@ def ground_truth_matches(
         unmatched_tol: min distance (px) that proves a keypoint unmatched.
         dense: whether the GT is dense; ``None`` derives it from ``valid_l``.
         dense_threshold: valid fraction from which GT counts as dense.
+        right_shift_y: vertical offset of the right view (augmentation), see
+            :func:`batched_ground_truth`.
 
     Returns:
         ``matches`` LongTensor ``[M, 2]`` (left index, right index), ``unmatched_l``
@@ -72,6 +75,7 @@ def ground_truth_matches(
         unmatched_tol=unmatched_tol,
         dense=dense,
         dense_threshold=dense_threshold,
+        right_shift_y=right_shift_y,
     )
     return target_to_indices(target[0])
 
@@ -96,6 +100,7 @@ def batched_ground_truth(
     unmatched_tol: float = 5.0,
     dense: bool | Tensor | None = None,
     dense_threshold: float = 0.9,
+    right_shift_y: Tensor | float | None = None,
 ) -> Tensor:
     """Ground truth of a padded batch as a dense target in the layout of ``P'``.
 
@@ -107,6 +112,8 @@ def batched_ground_truth(
         occ: optional, same shape, bool.
         match_tol, unmatched_tol, dense_threshold: see :func:`ground_truth_matches`.
         dense: bool for the whole batch, ``[B]`` bool, or ``None`` (derived per image).
+        right_shift_y: vertical offset of the right view, a float or ``[B]`` (the augmentation's
+            ``meta["right_shift_y"]``): left pixel ``(x, y)`` is seen at ``(x - d, y + shift)``.
 
     Returns:
         bool ``[B, K+1, N+1]``: ``[b, i, j]`` GT match, ``[b, i, N]`` left ``i`` unmatched,
@@ -129,7 +136,10 @@ def batched_ground_truth(
     labelled = mask_l & inside & valid.reshape(b, -1).gather(1, flat)
     occluded = torch.zeros_like(labelled) if occ is None else occ.reshape(b, -1).gather(1, flat)
 
-    warped = torch.stack([kpts_l[..., 0] - gt_disp, kpts_l[..., 1]], dim=-1)
+    shift = torch.zeros(b, 1, dtype=kpts_l.dtype, device=device)
+    if right_shift_y is not None:
+        shift = shift + torch.as_tensor(right_shift_y, dtype=kpts_l.dtype, device=device).reshape(-1, 1)
+    warped = torch.stack([kpts_l[..., 0] - gt_disp, kpts_l[..., 1] + shift], dim=-1)
     leaves = (warped[..., 0] < -0.5) | (warped[..., 0] > width - 0.5)
     candidate = labelled & ~occluded & ~leaves
 
