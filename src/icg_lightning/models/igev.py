@@ -1,0 +1,363 @@
+"""IGEV-Stereo (Xu et al., CVPR 2023) with the ``features()`` / ``decode()`` split of this project.
+
+Faithful to the official ``gangweiX/IGEV`` (IGEV-Stereo): MobileNetV2-100 feature pyramid
+upsampled to 1/4 and concatenated with a small stem (96 channels), ``conv`` + ``desc`` match
+features, an 8-group correlation volume regularised by a feature-guided 3D hourglass (the
+geometry encoding volume), soft-argmin initial disparity, and ConvGRU iterations that read the
+Combined Geometry Encoding Volume, with learned convex upsampling. 12,598,114 parameters at the
+defaults (``count_parameters``), the official count. Loaded with the same weights (official keys
+via :func:`convert_official_state_dict`), eval and training outputs matched the official code to
+4e-5 px at 128x256 (checked against gangweiX/IGEV with a timm stand-in; not vendored here).
+
+Choices where the official code leaves room:
+- Input is ``[0,1]`` RGB; the network maps it to ``2x-1`` (the official ``2*(x/255)-1``).
+- At eval, inputs are padded (replicate) on the top/right to a multiple of 32 and the prediction
+  is cropped back (the official pads symmetrically; the project's convention is top/right). In
+  training, H and W must already be multiples of 32 (a ``ValueError`` says so): padding there would
+  shift the features the ICG heads sample at keypoints.
+- ``freeze_bn`` keeps every ``BatchNorm2d`` in eval mode whenever ``.train()`` is called, exactly
+  the layers the official ``freeze_bn()`` freezes; the 3D BatchNorms keep training, as there.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..padding import pad_to_multiple, unpad
+from .backbones.mobilenetv2 import MobileNetV2Features, load_timm_weights
+from .blocks import build_gwc_volume, disparity_regression
+from .igev_geometry import (
+    BasicConv,
+    BasicConvIN,
+    CombinedGeoEncodingVolume,
+    Conv2x,
+    FeatureAtt,
+    GuidedHourglass,
+    context_upsample,
+)
+from .igev_update import BasicMultiUpdateBlock, MultiBasicEncoder
+
+__all__ = ["IGEVFeature", "IGEVStereo", "convert_official_state_dict", "igev_sequence_loss"]
+
+log = logging.getLogger(__name__)
+
+GWC_GROUPS = 8
+
+# Official ``feature.block<k>.<i>`` (slices of timm's stage list) -> timm stage index.
+_OFFICIAL_STAGE = {(0, 0): 0, (1, 0): 1, (2, 0): 2, (3, 0): 3, (3, 1): 4, (4, 0): 5}
+_OFFICIAL_BLOCK = re.compile(r"^feature\.block(\d)\.(\d)\.")
+
+
+def convert_official_state_dict(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """Rename an official IGEV-Stereo checkpoint (e.g. ``sceneflow.pth``) to this module's keys.
+
+    Strips DataParallel's ``module.``; maps ``feature.conv_stem/bn1`` and ``feature.block<k>.<i>``
+    to ``feature.backbone.*`` (timm layout); drops ``*.norm3.*``, which the official
+    ``ResidualBlock`` stores twice (it is also ``downsample.1``). Everything else keeps its name.
+    """
+    out = {}
+    for key, value in state_dict.items():
+        key = key.removeprefix("module.")
+        if ".norm3." in key:
+            continue
+        for part in ("conv_stem.", "bn1."):
+            if key.startswith("feature." + part):
+                key = "feature.backbone." + key.removeprefix("feature.")
+        match = _OFFICIAL_BLOCK.match(key)
+        if match:
+            stage = _OFFICIAL_STAGE[(int(match[1]), int(match[2]))]
+            key = f"feature.backbone.blocks.{stage}." + key[match.end() :]
+        out[key] = value
+    return out
+
+
+def igev_sequence_loss(
+    init_disp: Tensor,
+    disp_preds: Sequence[Tensor],
+    disp_gt: Tensor,
+    valid: Tensor,
+    gamma: float = 0.9,
+    max_disp: int = 192,
+) -> Tensor:
+    """IGEV's training loss: smooth-L1 on the initial disparity + gamma-weighted L1 per iteration.
+
+    ``loss = SL1(init) + sum_i g**(N-1-i) * L1(pred_i)`` with ``g = gamma ** (15 / (N-1))`` (so the
+    first of 22 predictions weighs ``0.9**15`` whatever N is); every term is a mean over the pixels
+    with ``valid & |gt| < max_disp``, as in the official ``sequence_loss``.
+
+    Args:
+        init_disp: ``[B,1,H,W]`` upsampled initial disparity.
+        disp_preds: ``N >= 1`` predictions ``[B,1,H,W]``, first to last iteration.
+        disp_gt: ``[B,1,H,W]`` ground truth.
+        valid: ``[B,1,H,W]`` bool (or float, ``>= 0.5`` counts as valid).
+        gamma: decay per iteration for a 16-step schedule.
+        max_disp: pixels with ``|gt| >= max_disp`` are ignored.
+
+    Returns:
+        Scalar. With ``N == 1`` the single prediction weighs 1 (the official divides by zero);
+        with no valid pixel the loss is an exact zero that keeps the graph (the official is NaN).
+    """
+    if len(disp_preds) < 1:
+        raise ValueError("igev_sequence_loss needs at least one iteration prediction")
+    mask = (valid >= 0.5) if valid.dtype != torch.bool else valid
+    mask = mask & (disp_gt.abs() < max_disp)
+    if not mask.any():
+        return init_disp.sum() * 0.0 + sum(p.sum() for p in disp_preds) * 0.0
+    gt = disp_gt[mask]
+    loss = F.smooth_l1_loss(init_disp[mask], gt, reduction="mean")
+    n = len(disp_preds)
+    decay = gamma ** (15 / (n - 1)) if n > 1 else 1.0
+    for i, pred in enumerate(disp_preds):
+        loss = loss + decay ** (n - 1 - i) * (pred[mask] - gt).abs().mean()
+    return loss
+
+
+class IGEVFeature(nn.Module):
+    """MobileNetV2 pyramid refined top-down to 1/4: ``[x4 48, x8 64, x16 192, x32 160]`` channels.
+
+    ``backbone`` holds timm's ``mobilenetv2_100`` layout (see ``backbones/mobilenetv2.py``).
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.backbone = MobileNetV2Features()
+        c = self.backbone.out_channels  # (16, 24, 32, 96, 160)
+        self.deconv32_16 = Conv2x(c[4], c[3], deconv=True, instance_norm=True)
+        self.deconv16_8 = Conv2x(2 * c[3], c[2], deconv=True, instance_norm=True)
+        self.deconv8_4 = Conv2x(2 * c[2], c[1], deconv=True, instance_norm=True)
+        self.conv4 = BasicConvIN(2 * c[1], 2 * c[1], kernel_size=3, padding=1)
+
+    def forward(self, x: Tensor) -> list[Tensor]:
+        """``x [B,3,H,W]`` in ``[-1,1]`` -> maps at 1/4, 1/8, 1/16, 1/32."""
+        _, x4, x8, x16, x32 = self.backbone(x)
+        x16 = self.deconv32_16(x32, x16)
+        x8 = self.deconv16_8(x16, x8)
+        x4 = self.conv4(self.deconv8_4(x8, x4))
+        return [x4, x8, x16, x32]
+
+
+def _stem(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(
+        BasicConvIN(cin, cout, kernel_size=3, stride=2, padding=1),
+        nn.Conv2d(cout, cout, 3, 1, 1, bias=False),
+        nn.InstanceNorm2d(cout),
+        nn.ReLU(),
+    )
+
+
+class IGEVStereo(nn.Module):
+    """IGEV-Stereo network.
+
+    Args:
+        max_disp: disparity range of the geometry volume at full resolution; a multiple of 32 (the
+            hourglass halves the 1/4-resolution range three times).
+        train_iters: GRU iterations in training mode (official 22).
+        valid_iters: GRU iterations in eval mode (official 32).
+        corr_levels: pyramid levels of the combined volume.
+        corr_radius: lookup radius at each level.
+        n_gru_layers: 1-3 GRU levels (1/4, 1/8, 1/16).
+        hidden_dims: hidden (= context) channels per level; all equal, as the official model's
+            indexing requires.
+        backbone_weights: local timm ``mobilenetv2_100`` checkpoint, or ``None`` for random init.
+        freeze_bn: keep ``BatchNorm2d`` layers in eval mode in training (official recipe).
+
+    ``forward(left, right)`` with ``[B,3,H,W]`` in ``[0,1]`` returns ``{"disp": [B,1,H,W]}`` in eval
+    and additionally ``"disp_preds"`` (upsampled initial disparity, then one per iteration) in
+    training.
+    """
+
+    feature_stride = 4
+    feature_channels = 96
+    pad_multiple = 32
+
+    def __init__(
+        self,
+        max_disp: int = 192,
+        train_iters: int = 22,
+        valid_iters: int = 32,
+        corr_levels: int = 2,
+        corr_radius: int = 4,
+        n_gru_layers: int = 3,
+        hidden_dims: Sequence[int] = (128, 128, 128),
+        backbone_weights: str | Path | None = None,
+        freeze_bn: bool = True,
+    ) -> None:
+        super().__init__()
+        hidden_dims = tuple(int(d) for d in hidden_dims)
+        if max_disp % 32 != 0 or max_disp <= 0:
+            raise ValueError(f"max_disp must be a positive multiple of 32, got {max_disp}")
+        if len(hidden_dims) != 3 or len(set(hidden_dims)) != 1:
+            raise ValueError(f"hidden_dims must be three equal values, got {hidden_dims}")
+        if n_gru_layers not in (1, 2, 3):
+            raise ValueError(f"n_gru_layers must be 1, 2 or 3, got {n_gru_layers}")
+        self.max_disp = max_disp
+        self.train_iters = train_iters
+        self.valid_iters = valid_iters
+        self.corr_levels = corr_levels
+        self.corr_radius = corr_radius
+        self.n_gru_layers = n_gru_layers
+        self.keep_bn_frozen = freeze_bn
+
+        self.cnet = MultiBasicEncoder(output_dims=[hidden_dims, hidden_dims])
+        geo_planes = corr_levels * (2 * corr_radius + 1) * (GWC_GROUPS + 1)
+        self.update_block = BasicMultiUpdateBlock(hidden_dims, n_gru_layers, geo_planes)
+        self.context_zqr_convs = nn.ModuleList(
+            nn.Conv2d(hidden_dims[i], 3 * hidden_dims[i], 3, padding=1) for i in range(n_gru_layers)
+        )
+        self.feature = IGEVFeature()
+        self.stem_2 = _stem(3, 32)
+        self.stem_4 = _stem(32, 48)
+        self.spx = nn.Sequential(nn.ConvTranspose2d(64, 9, kernel_size=4, stride=2, padding=1))
+        self.spx_2 = Conv2x(24, 32, deconv=True, instance_norm=True)
+        self.spx_4 = nn.Sequential(
+            BasicConvIN(96, 24, kernel_size=3, stride=1, padding=1),
+            nn.Conv2d(24, 24, 3, 1, 1, bias=False),
+            nn.InstanceNorm2d(24),
+            nn.ReLU(),
+        )
+        self.spx_2_gru = Conv2x(32, 32, deconv=True)
+        self.spx_gru = nn.Sequential(nn.ConvTranspose2d(64, 9, kernel_size=4, stride=2, padding=1))
+        self.conv = BasicConvIN(96, 96, kernel_size=3, padding=1, stride=1)
+        self.desc = nn.Conv2d(96, 96, kernel_size=1)
+        self.corr_stem = BasicConv(8, 8, is_3d=True, kernel_size=3, stride=1, padding=1)
+        self.corr_feature_att = FeatureAtt(8, 96)
+        self.cost_agg = GuidedHourglass(8)
+        self.classifier = nn.Conv3d(8, 1, 3, 1, 1, bias=False)
+
+        if backbone_weights is not None:
+            load_timm_weights(self.feature.backbone, backbone_weights)
+        else:
+            log.warning(
+                "IGEVStereo: no backbone_weights given, MobileNetV2 starts from random weights; "
+                "accuracy will be lower than with timm's ImageNet weights (model.backbone_weights)"
+            )
+
+    def freeze_bn(self) -> None:
+        """Put every ``BatchNorm2d`` in eval mode (running statistics used, not updated)."""
+        for m in self.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                m.eval()
+
+    def train(self, mode: bool = True) -> IGEVStereo:
+        super().train(mode)
+        if mode and self.keep_bn_frozen:
+            self.freeze_bn()
+        return self
+
+    def _prepare(self, image: Tensor) -> tuple[Tensor, tuple[int, int, int, int]]:
+        h, w = image.shape[-2:]
+        if self.training:
+            if h % self.pad_multiple or w % self.pad_multiple:
+                raise ValueError(
+                    f"IGEVStereo in training needs H and W divisible by {self.pad_multiple}, got "
+                    f"{h}x{w}: crop the training samples accordingly"
+                )
+            return image, (0, 0, 0, 0)
+        return pad_to_multiple(image, self.pad_multiple, mode="replicate")
+
+    def features(self, left: Tensor, right: Tensor) -> tuple[dict, dict]:
+        """Match features of both views.
+
+        Args:
+            left, right: ``[B,3,H,W]`` in ``[0,1]``.
+
+        Returns:
+            ``(feats_l, feats_r)``; both hold ``"unary"`` ``[B,96,H'/4,W'/4]`` (the ``desc(conv(.))``
+            features the volumes are built from; ``H', W'`` are the padded size at eval). The left
+            dict also holds ``"pyramid"`` (the 1/4..1/32 guidance maps), ``"stem_2x"``
+            ``[B,32,H'/2,W'/2]`` and ``"pads"`` (what was padded, ``F.pad`` order).
+        """
+        left, pads = self._prepare(left)
+        right, _ = self._prepare(right)
+        out = []
+        for image in (left, right):
+            image = 2 * image - 1
+            pyramid = self.feature(image)
+            stem_2x = self.stem_2(image)
+            pyramid[0] = torch.cat((pyramid[0], self.stem_4(stem_2x)), 1)
+            out.append(
+                {"unary": self.desc(self.conv(pyramid[0])), "pyramid": pyramid, "stem_2x": stem_2x}
+            )
+        out[0]["pads"] = pads
+        return out[0], {"unary": out[1]["unary"]}
+
+    def upsample_disp(self, disp: Tensor, mask_feat: Tensor, stem_2x: Tensor) -> Tensor:
+        """1/4-res ``disp [B,1,h,w]`` -> full-res ``[B,1,4h,4w]`` with weights from the GRU state."""
+        weights = F.softmax(self.spx_gru(self.spx_2_gru(mask_feat, stem_2x)), 1)
+        return context_upsample(disp * 4.0, weights.float())
+
+    def decode(
+        self, feats_l: dict, feats_r: dict, left: Tensor, right: Tensor, iters: int | None = None
+    ) -> dict[str, Tensor | list[Tensor]]:
+        """Disparity from the features (see class docstring for the output).
+
+        Args:
+            feats_l, feats_r: from :meth:`features`.
+            left: ``[B,3,H,W]`` in ``[0,1]`` (the context network reads it); ``right`` is unused.
+            iters: GRU iterations; default ``train_iters`` / ``valid_iters`` by mode.
+        """
+        del right
+        if iters is None:
+            iters = self.train_iters if self.training else self.valid_iters
+        pads = feats_l["pads"]
+        image = 2 * F.pad(left, pads, mode="replicate") - 1 if any(pads) else 2 * left - 1
+        match_l, match_r = feats_l["unary"], feats_r["unary"]
+        pyramid, stem_2x = feats_l["pyramid"], feats_l["stem_2x"]
+
+        num_disp = self.max_disp // 4
+        volume = build_gwc_volume(match_l, match_r, num_disp, GWC_GROUPS)
+        volume = self.corr_feature_att(self.corr_stem(volume), pyramid[0])
+        geo_volume = self.cost_agg(volume, pyramid)
+        prob = F.softmax(self.classifier(geo_volume).squeeze(1), dim=1)
+        init_disp = disparity_regression(prob, num_disp).float()
+        del prob, volume
+
+        levels = self.cnet(image, num_layers=self.n_gru_layers)
+        net = [torch.tanh(level[0]) for level in levels]
+        inp = [
+            list(conv(torch.relu(level[1])).chunk(3, dim=1))
+            for level, conv in zip(levels, self.context_zqr_convs)
+        ]
+
+        # The lookup runs in float32 even under autocast: bf16 sampling positions lose sub-pixel
+        # precision at disparities above 64.
+        with torch.autocast(device_type=match_l.device.type, enabled=False):
+            geo_fn = CombinedGeoEncodingVolume(
+                match_l, match_r, geo_volume, self.corr_levels, self.corr_radius
+            )
+        b, _, h, w = match_l.shape
+        coords = torch.arange(w, device=match_l.device, dtype=torch.float32)
+        coords = coords.view(1, 1, w, 1).expand(b, h, w, 1)
+        disp, preds = init_disp, []
+        for itr in range(iters):
+            disp = disp.detach()  # as RAFT: each step is supervised, no gradient through the chain
+            with torch.autocast(device_type=match_l.device.type, enabled=False):
+                geo = geo_fn(disp, coords)
+            net, mask_feat, delta = self.update_block(net, inp, geo, disp)
+            disp = disp + delta.float()
+            if self.training or itr == iters - 1:
+                preds.append(self.upsample_disp(disp, mask_feat, stem_2x))
+
+        if not self.training:
+            return {"disp": unpad(preds[-1], pads)}
+        spx = self.spx(self.spx_2(self.spx_4(pyramid[0]), stem_2x))
+        init_up = context_upsample(init_disp * 4.0, F.softmax(spx, 1).float())
+        preds = [unpad(p, pads) for p in [init_up, *preds]]
+        return {"disp": preds[-1], "disp_preds": preds}
+
+    def forward(self, left: Tensor, right: Tensor, iters: int | None = None) -> dict:
+        """``decode(*features(left, right), left, right)``."""
+        feats_l, feats_r = self.features(left, right)
+        return self.decode(feats_l, feats_r, left, right, iters=iters)
+
+    def disparity_loss(self, out: dict, disp_gt: Tensor, valid: Tensor) -> Tensor:
+        """The official sequence loss on ``out["disp_preds"]``; see :func:`igev_sequence_loss`."""
+        preds = out["disp_preds"]
+        return igev_sequence_loss(preds[0], preds[1:], disp_gt, valid, max_disp=self.max_disp)
