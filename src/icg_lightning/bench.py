@@ -64,7 +64,9 @@ def run_bench(cfg: DictConfig) -> dict[str, float]:
     batch["valid"] = torch.ones_like(batch["disp"], dtype=torch.bool)
     batch = {k: v.to(device) for k, v in batch.items()}
     autocast = (
-        torch.autocast(device.type, dtype=torch.bfloat16) if cfg.precision == "bf16" else nullcontext()
+        torch.autocast(device.type, dtype=torch.bfloat16)
+        if cfg.precision == "bf16"
+        else nullcontext()
     )
     results: dict[str, float] = {}
     stages = set(cfg.stages)
@@ -98,7 +100,9 @@ def run_bench(cfg: DictConfig) -> dict[str, float]:
             )
     results["net_parameters"] = float(sum(p.numel() for p in net.parameters()))
     if "train_step_icg_s" in results and "train_step_baseline_s" in results:
-        results["icg_overhead_ratio"] = results["train_step_icg_s"] / results["train_step_baseline_s"]
+        results["icg_overhead_ratio"] = (
+            results["train_step_icg_s"] / results["train_step_baseline_s"]
+        )
     return results
 
 

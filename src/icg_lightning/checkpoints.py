@@ -44,7 +44,11 @@ def build_network(ckpt: dict[str, Any], model_cfg: DictConfig | dict | None = No
     if model_cfg is None:
         model_cfg = ckpt.get("model_config")
         if model_cfg is None:
-            raise ValueError("the checkpoint holds no model_config: give the architecture with model=NAME")
-    net = hydra.utils.instantiate(OmegaConf.create(model_cfg) if isinstance(model_cfg, dict) else model_cfg)
+            raise ValueError(
+                "the checkpoint holds no model_config: give the architecture with model=NAME"
+            )
+    net = hydra.utils.instantiate(
+        OmegaConf.create(model_cfg) if isinstance(model_cfg, dict) else model_cfg
+    )
     net.load_state_dict(network_state_dict(ckpt), strict=True)
     return net.eval()

@@ -131,10 +131,20 @@ class DisparityMetrics(Metric):
         self.max_disp = max_disp
         self.reduction = reduction
         for name in METRIC_NAMES:
-            self.add_state(f"ratio_{name}", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
-            self.add_state(f"sum_{name}", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
-        self.add_state("images", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
-        self.add_state("pixels", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
+            self.add_state(
+                f"ratio_{name}",
+                default=torch.tensor(0.0, dtype=torch.float64),
+                dist_reduce_fx="sum",
+            )
+            self.add_state(
+                f"sum_{name}", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum"
+            )
+        self.add_state(
+            "images", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum"
+        )
+        self.add_state(
+            "pixels", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum"
+        )
 
     def update(self, pred: Tensor, gt: Tensor, valid: Tensor) -> None:
         sums, counts = per_image_metrics(pred, gt, valid, self.max_disp)

@@ -8,7 +8,9 @@ from torch import Tensor
 __all__ = ["pad_to_multiple", "unpad"]
 
 
-def pad_to_multiple(x: Tensor, multiple: int = 32, mode: str = "replicate") -> tuple[Tensor, tuple[int, int, int, int]]:
+def pad_to_multiple(
+    x: Tensor, multiple: int = 32, mode: str = "replicate"
+) -> tuple[Tensor, tuple[int, int, int, int]]:
     """Pad ``[B,C,H,W]`` on the top and right so that ``H`` and ``W`` are multiples of ``multiple``.
 
     Padding goes on the top and the right (the convention of GwcNet's KITTI test code) so that the

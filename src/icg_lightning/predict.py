@@ -40,7 +40,9 @@ def main(cfg: DictConfig) -> None:
     if cfg.get("left") and cfg.get("right"):
         left = torch.from_numpy(read_image(cfg.left)).permute(2, 0, 1)[None]
         right = torch.from_numpy(read_image(cfg.right)).permute(2, 0, 1)[None]
-        _write(module.predict_disparity(left, right), out_dir, Path(cfg.left).stem, cfg.kitti_format)
+        _write(
+            module.predict_disparity(left, right), out_dir, Path(cfg.left).stem, cfg.kitti_format
+        )
     elif cfg.get("data"):
         datamodule = hydra.utils.instantiate(cfg.data)
         datamodule.prepare_data()

@@ -60,9 +60,12 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 
     log.info("data: %s", cfg.data._target_)
     datamodule: pl.LightningDataModule = hydra.utils.instantiate(cfg.data)
-    log.info("module: net=%s teacher=%s icg=%s", cfg.model._target_,
-             cfg.teacher._target_ if cfg.get("teacher") else None,
-             cfg.icg._target_ if cfg.get("icg") else None)
+    log.info(
+        "module: net=%s teacher=%s icg=%s",
+        cfg.model._target_,
+        cfg.teacher._target_ if cfg.get("teacher") else None,
+        cfg.icg._target_ if cfg.get("icg") else None,
+    )
     module: pl.LightningModule = hydra.utils.instantiate(cfg.module)
     module.model_config = OmegaConf.to_container(cfg.model, resolve=True)
     if cfg.get("init_from"):
@@ -75,7 +78,9 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 
     callbacks = instantiate_list(cfg.get("callbacks"))
     loggers = instantiate_list(cfg.get("logger"))
-    trainer: pl.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    trainer: pl.Trainer = hydra.utils.instantiate(
+        cfg.trainer, callbacks=callbacks, logger=loggers or False
+    )
 
     metrics: dict[str, Any] = {}
     if cfg.get("train", True):
@@ -94,14 +99,20 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         names = [data_option_name()] + list(cfg.get("test_benchmarks") or [])
         for name in names:
             data_cfg = cfg.data if name == names[0] else benchmark_config(cfg, name)
-            bench_metrics, bench_dm = evaluate_benchmark(module, data_cfg, _eval_trainer_kwargs(cfg))
+            bench_metrics, bench_dm = evaluate_benchmark(
+                module, data_cfg, _eval_trainer_kwargs(cfg)
+            )
             results[name] = bench_metrics
             if not cfg.trainer.get("fast_dev_run"):
                 save_prediction_picture(module, bench_dm, out_dir / "predictions" / f"{name}.png")
         write_results(results, out_dir)
         for name, r in results.items():
-            log.info("%s: EPE %.3f px, bad-2 %.2f %%", name, r.get("test/epe", float("nan")),
-                     r.get("test/bad2", float("nan")))
+            log.info(
+                "%s: EPE %.3f px, bad-2 %.2f %%",
+                name,
+                r.get("test/epe", float("nan")),
+                r.get("test/bad2", float("nan")),
+            )
         metrics["test"] = results
     return metrics
 
