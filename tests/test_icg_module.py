@@ -148,3 +148,40 @@ def test_learning_lowers_all_three_losses():
     for key in first:
         assert last[key] < 0.2 * first[key], (key, first[key], last[key])
     assert stats["student_precision"].item() == 1.0
+
+
+def _pad_teacher(teacher, extra):
+    """The same teacher output with ``extra`` more padded keypoint slots per image."""
+    out = dict(teacher)
+    b = teacher["keypoints_l"].shape[0]
+    for side in ("l", "r"):
+        out[f"keypoints_{side}"] = torch.cat([teacher[f"keypoints_{side}"], torch.zeros(b, extra, 2)], 1)
+        out[f"kp_mask_{side}"] = torch.cat(
+            [teacher[f"kp_mask_{side}"], torch.zeros(b, extra, dtype=torch.bool)], 1
+        )
+        out[f"scores_{side}"] = torch.cat([teacher[f"scores_{side}"], torch.zeros(b, extra)], 1)
+    p = teacher["assignment"]
+    k = p.shape[1] - 1
+    padded = torch.zeros(b, k + extra + 1, k + extra + 1)
+    padded[:, :k, :k] = p[:, :k, :k]
+    padded[:, :k, -1] = p[:, :k, -1]
+    padded[:, -1, :k] = p[:, -1, :k]
+    out["assignment"] = padded
+    return out
+
+
+def test_trimming_the_padding_changes_no_loss():
+    from icg_lightning.icg import trim_keypoint_padding
+
+    fl, fr, teacher, batch = _fabricate()
+    padded = _pad_teacher(teacher, 20)
+    trimmed = trim_keypoint_padding(padded)
+    assert trimmed["keypoints_l"].shape == (2, 12, 2) and trimmed["assignment"].shape == (2, 13, 13)
+    assert torch.equal(trimmed["assignment"], teacher["assignment"])
+    torch.manual_seed(0)
+    icg = ICG(16, intra_layers=1, cross_layers=1, descriptor_dim=16, num_heads=2).eval()
+    with torch.no_grad():
+        a, _ = icg(fl, fr, teacher, batch)
+        b, _ = icg(fl, fr, padded, batch)
+    for name in a:
+        assert b[name].item() == pytest.approx(a[name].item(), rel=1e-5, abs=1e-6)

@@ -4,7 +4,7 @@ default_root_dir: ${paths.output_dir}
 accelerator: auto
 devices: 1
 precision: 32-true # bf16-mixed on GPUs (fp16 overflows in IGEV's GRUs)
-max_epochs: 10
+max_epochs: 4 # the embedded default: 4 epochs of the 400 synthetic pairs (~15 min on 2 cores)
 min_epochs: 1
 gradient_clip_val: ${oc.select:optim.gradient_clip_val,null}
 check_val_every_n_epoch: 1

@@ -8,12 +8,13 @@
 """
 
 from .cross import CrossDecoder, sample_descriptors
-from .heads import ICG
+from .heads import ICG, trim_keypoint_padding
 from .intra import IntraDecoder, focal_loss, intra_loss
 from .losses import cross_hard_loss, cross_soft_loss, match_precision
 from .matching import batched_ground_truth, ground_truth_matches, target_to_indices
 
 __all__ = [
+    "trim_keypoint_padding",
     "ICG",
     "CrossDecoder",
     "IntraDecoder",

@@ -20,9 +20,36 @@ from .intra import IntraDecoder, check_resolution, intra_loss
 from .losses import cross_hard_loss, cross_soft_loss, match_precision
 from .matching import batched_ground_truth
 
-__all__ = ["ICG"]
+__all__ = ["ICG", "trim_keypoint_padding"]
 
 _TEACHER_KEYS_CROSS = ("keypoints_l", "keypoints_r", "kp_mask_l", "kp_mask_r", "assignment")
+
+
+def trim_keypoint_padding(teacher_out: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """Drop the keypoint slots that are padding in every image of the batch.
+
+    Teachers pad each image to ``max_keypoints`` so that shapes are static, but a training crop
+    often has far fewer keypoints (the synthetic 128x256 crops: 25-60 of 512). Attention and
+    Sinkhorn cost grows with the padded size, and padded slots are masked out of every loss, so
+    cutting them changes no value (tested) and saves most of the cross-view decoder's time.
+
+    Returns:
+        A copy of ``teacher_out`` with ``keypoints_*`` ``[B,K',2]``, ``kp_mask_*``/``scores_*``
+        ``[B,K']`` and ``assignment`` ``[B,K_l'+1,K_r'+1]`` (dustbins kept last).
+    """
+    out = dict(teacher_out)
+    keep = {}
+    for side in ("l", "r"):
+        used = teacher_out[f"kp_mask_{side}"].bool().any(dim=0).nonzero()
+        keep[side] = int(used.max()) + 1 if used.numel() else 0
+        for key in (f"keypoints_{side}", f"kp_mask_{side}", f"scores_{side}"):
+            if key in teacher_out and teacher_out[key] is not None:
+                out[key] = teacher_out[key][:, : keep[side]]
+    if "assignment" in teacher_out:
+        p = teacher_out["assignment"]
+        rows = torch.cat([p[:, : keep["l"]], p[:, -1:]], dim=1)
+        out["assignment"] = torch.cat([rows[:, :, : keep["r"]], rows[:, :, -1:]], dim=2)
+    return out
 
 
 class ICG(nn.Module):
@@ -144,6 +171,7 @@ class ICG(nn.Module):
             missing = [key for key in _TEACHER_KEYS_CROSS if key not in teacher_out]
             if missing:
                 raise KeyError(f"the cross-view losses need teacher outputs {missing}")
+            teacher_out = trim_keypoint_padding(teacher_out)
             kpts_l, kpts_r = teacher_out["keypoints_l"], teacher_out["keypoints_r"]
             mask_l, mask_r = teacher_out["kp_mask_l"].bool(), teacher_out["kp_mask_r"].bool()
             log_p = self.cross(
