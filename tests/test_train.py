@@ -15,16 +15,24 @@ from icg_lightning.export import export_network
 from icg_lightning.train import train
 
 
-def test_fast_dev_run_with_icg(tmp_path, data_dir):
-    cfg = compose_config(
-        "train", ["debug=fdr", "test_benchmarks=[]", *TINY_SYNTHETIC], tmp_path, data_dir
-    )
+@pytest.mark.parametrize("model", ["gwcnet_cpu", "igev_cpu"])
+def test_fast_dev_run_with_icg(tmp_path, data_dir, model):
+    overrides = ["debug=fdr", f"model={model}", "test_benchmarks=[]", *TINY_SYNTHETIC]
+    cfg = compose_config("train", overrides, tmp_path, data_dir)
     metrics = train(cfg)
     # one step ran every term of the paper's eq. 4
     for name in ("total", "disp", "intra", "cross_soft", "cross_hard"):
         assert torch.isfinite(torch.tensor(metrics[f"train/loss_{name}"]))
     result = metrics["test"]["data"]
     assert 0.0 <= result["test/bad2"] <= 100.0 and result["test/epe"] > 0
+
+
+def test_baseline_sweep_row_does_not_build_the_teacher(tmp_path, data_dir):
+    # The paper's teacher needs weight files that are not here: icg=none must not even build it.
+    overrides = ["debug=fdr", "icg=none", "teacher=superpoint_superglue", *TINY_SYNTHETIC]
+    cfg = compose_config("train", overrides, tmp_path, data_dir)
+    metrics = train(cfg)
+    assert "train/loss_intra" not in metrics and "train/loss_disp" in metrics
 
 
 @pytest.fixture(scope="module")

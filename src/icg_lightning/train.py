@@ -20,7 +20,7 @@ import hydra
 import lightning.pytorch as pl
 import torch
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from icg_lightning.checkpoints import load_checkpoint, network_state_dict
 from icg_lightning.utils import (
@@ -66,6 +66,11 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         cfg.teacher._target_ if cfg.get("teacher") else None,
         cfg.icg._target_ if cfg.get("icg") else None,
     )
+    if cfg.get("icg") is None and cfg.module.get("teacher") is not None:
+        # Baseline training: the teacher is not even built (no weights needed, nothing runs).
+        log.info("icg=none: the teacher is not built")
+        with open_dict(cfg):
+            cfg.module.teacher = None
     module: pl.LightningModule = hydra.utils.instantiate(cfg.module)
     module.model_config = OmegaConf.to_container(cfg.model, resolve=True)
     if cfg.get("init_from"):
