@@ -27,7 +27,9 @@ def collect(sweep_dir: str | Path) -> list[dict[str, object]]:
         overrides_path = job / ".hydra" / "overrides.yaml"
         overrides = yaml.safe_load(overrides_path.read_text()) if overrides_path.is_file() else []
         for benchmark, metrics in json.loads(results_path.read_text()).items():
-            rows.append({"job": job.name, "overrides": overrides, "benchmark": benchmark, **metrics})
+            rows.append(
+                {"job": job.name, "overrides": overrides, "benchmark": benchmark, **metrics}
+            )
     if not rows:
         raise FileNotFoundError(f"no */results.json under {sweep_dir}: is it a sweep folder?")
     return rows

@@ -28,7 +28,9 @@ TINY_SYNTHETIC = [
 torch.set_num_threads(min(2, torch.get_num_threads()))
 
 
-def compose_config(config_name: str, overrides: list[str], root: Path, data_dir: Path | None = None) -> DictConfig:
+def compose_config(
+    config_name: str, overrides: list[str], root: Path, data_dir: Path | None = None
+) -> DictConfig:
     """Compose ``conf/<config_name>.yaml`` as the command line would, writing under ``root``."""
     GlobalHydra.instance().clear()
     paths = [f"paths.root_dir={root}", f"paths.output_dir={root / 'out'}"]

@@ -5,9 +5,9 @@ from __future__ import annotations
 import hydra
 import pytest
 import torch
-from conftest import CONF_DIR, compose_config
 from omegaconf import OmegaConf
 
+from conftest import CONF_DIR, compose_config
 from icg_lightning.module import StereoLitModule
 
 
@@ -125,7 +125,9 @@ def test_slurm_launcher_composes(tmp_path):
 
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose("train", overrides=["hydra/launcher=slurm", "trainer=ddp"], return_hydra_config=True)
+        cfg = compose(
+            "train", overrides=["hydra/launcher=slurm", "trainer=ddp"], return_hydra_config=True
+        )
     assert "submitit" in cfg.hydra.launcher._target_
     assert cfg.hydra.launcher.tasks_per_node == cfg.trainer.devices == 4
 

@@ -155,7 +155,9 @@ def _pad_teacher(teacher, extra):
     out = dict(teacher)
     b = teacher["keypoints_l"].shape[0]
     for side in ("l", "r"):
-        out[f"keypoints_{side}"] = torch.cat([teacher[f"keypoints_{side}"], torch.zeros(b, extra, 2)], 1)
+        out[f"keypoints_{side}"] = torch.cat(
+            [teacher[f"keypoints_{side}"], torch.zeros(b, extra, 2)], 1
+        )
         out[f"kp_mask_{side}"] = torch.cat(
             [teacher[f"kp_mask_{side}"], torch.zeros(b, extra, dtype=torch.bool)], 1
         )

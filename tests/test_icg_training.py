@@ -5,8 +5,8 @@ from __future__ import annotations
 import csv
 
 import pytest
-from conftest import TINY_SYNTHETIC, compose_config
 
+from conftest import TINY_SYNTHETIC, compose_config
 from icg_lightning.train import train
 
 

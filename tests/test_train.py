@@ -7,8 +7,8 @@ import json
 import hydra
 import pytest
 import torch
-from conftest import TINY_SYNTHETIC, compose_config
 
+from conftest import TINY_SYNTHETIC, compose_config
 from icg_lightning.checkpoints import build_network, load_checkpoint
 from icg_lightning.eval import evaluate
 from icg_lightning.export import export_network

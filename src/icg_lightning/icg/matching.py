@@ -138,7 +138,9 @@ def batched_ground_truth(
 
     shift = torch.zeros(b, 1, dtype=kpts_l.dtype, device=device)
     if right_shift_y is not None:
-        shift = shift + torch.as_tensor(right_shift_y, dtype=kpts_l.dtype, device=device).reshape(-1, 1)
+        shift = shift + torch.as_tensor(right_shift_y, dtype=kpts_l.dtype, device=device).reshape(
+            -1, 1
+        )
     warped = torch.stack([kpts_l[..., 0] - gt_disp, kpts_l[..., 1] + shift], dim=-1)
     leaves = (warped[..., 0] < -0.5) | (warped[..., 0] > width - 0.5)
     candidate = labelled & ~occluded & ~leaves
