@@ -21,3 +21,4 @@ warmup: 1
 repeats: 3
 precision: fp32 # fp32 | bf16 (autocast; on GPUs)
 stages: [inference, train_baseline, train_icg, teacher]
+flush_denormals: true # false shows what denormal floats cost on the CPU (see utils.flush_denormals)

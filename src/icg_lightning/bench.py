@@ -21,6 +21,7 @@ import torch
 from omegaconf import DictConfig
 
 from icg_lightning.module import StereoLitModule
+from icg_lightning.utils import flush_denormals
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +53,8 @@ def run_bench(cfg: DictConfig) -> dict[str, float]:
     """The benchmark's figures in seconds, keyed by stage."""
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.threads))
+    if cfg.get("flush_denormals", True):
+        flush_denormals()
     device = torch.device(cfg.device)
     b, h, w = cfg.batch_size, cfg.height, cfg.width
     gen = torch.Generator().manual_seed(0)

@@ -19,7 +19,13 @@ from omegaconf import DictConfig
 from icg_lightning.checkpoints import build_network, load_checkpoint
 from icg_lightning.module import StereoLitModule
 from icg_lightning.train import _eval_trainer_kwargs, data_option_name
-from icg_lightning.utils import benchmark_config, evaluate_benchmark, task_wrapper, write_results
+from icg_lightning.utils import (
+    benchmark_config,
+    evaluate_benchmark,
+    flush_denormals,
+    task_wrapper,
+    write_results,
+)
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +33,7 @@ log = logging.getLogger(__name__)
 @task_wrapper
 def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
     """Evaluate ``cfg.ckpt_path`` on ``cfg.benchmarks`` (or ``cfg.data``); returns the results."""
+    flush_denormals()
     if cfg.get("seed") is not None:
         pl.seed_everything(cfg.seed, workers=True)
     ckpt = load_checkpoint(cfg.ckpt_path)

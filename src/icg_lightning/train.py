@@ -26,6 +26,7 @@ from icg_lightning.checkpoints import load_checkpoint, network_state_dict
 from icg_lightning.utils import (
     benchmark_config,
     evaluate_benchmark,
+    flush_denormals,
     instantiate_list,
     save_prediction_picture,
     task_wrapper,
@@ -54,6 +55,7 @@ def _eval_trainer_kwargs(cfg: DictConfig) -> dict[str, Any]:
 @task_wrapper
 def train(cfg: DictConfig) -> dict[str, Any]:
     """Fit and test according to ``cfg``; returns the collected metrics."""
+    flush_denormals()
     if cfg.get("seed") is not None:
         pl.seed_everything(cfg.seed, workers=True)
     out_dir = Path(cfg.paths.output_dir)
