@@ -3,15 +3,20 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import hydra
+import numpy as np
 import pytest
 import torch
 
 from conftest import TINY_SYNTHETIC, compose_config
 from icg_lightning.checkpoints import build_network, load_checkpoint
+from icg_lightning.data.io import read_image, read_kitti_disparity, read_pfm, write_image
 from icg_lightning.eval import evaluate
 from icg_lightning.export import export_network
+from icg_lightning.module import StereoLitModule
 from icg_lightning.train import train
 
 
@@ -97,3 +102,34 @@ def test_export_loads_strictly_into_the_bare_baseline(trained_run, tmp_path):
     x = torch.rand(1, 3, 64, 128), torch.rand(1, 3, 64, 128)
     with torch.no_grad():
         assert torch.equal(bare(*x)["disp"], net(*x)["disp"])
+
+
+def test_predict_writes_the_bare_network_disparity(trained_run, tmp_path):
+
+    root, cfg, _ = trained_run
+    gen = np.random.default_rng(0)
+    left, right = gen.random((50, 70, 3)), gen.random((50, 70, 3))  # odd size: padded, cropped
+    write_image(tmp_path / "im0.png", left)
+    write_image(tmp_path / "im1.png", right)
+    ckpt_path = root / "out" / "checkpoints" / "last.ckpt"
+    out_dir = tmp_path / "pred"
+    args = [
+        f"ckpt_path={ckpt_path}",
+        f"left={tmp_path / 'im0.png'}",
+        f"right={tmp_path / 'im1.png'}",
+    ]
+    args += [f"output_dir={out_dir}", "kitti_format=true", f"hydra.run.dir={tmp_path / 'run'}"]
+    subprocess.run([sys.executable, "-m", "icg_lightning.predict", *args], check=True)
+    disp = read_pfm(out_dir / "im0.pfm")
+    assert disp.shape == (50, 70) and (out_dir / "im0.png").is_file()
+    net = build_network(load_checkpoint(ckpt_path))
+
+    module = StereoLitModule(net).eval()
+    to_tensor = lambda p: torch.from_numpy(read_image(p)).permute(2, 0, 1)[None]  # noqa: E731
+    expected = module.predict_disparity(
+        to_tensor(tmp_path / "im0.png"), to_tensor(tmp_path / "im1.png")
+    )
+    np.testing.assert_allclose(disp, expected[0, 0].numpy(), atol=1e-4)
+
+    kitti, _ = read_kitti_disparity(out_dir / "im0_kitti.png")
+    np.testing.assert_allclose(kitti, np.round(np.clip(disp, 0, None) * 256) / 256, atol=1 / 256)
