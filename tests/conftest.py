@@ -10,7 +10,7 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig
 
-CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+from icg_lightning.utils import CONF_DIR
 
 # Small enough for CI's 2 cores; the same generator and reader as the embedded default.
 TINY_SYNTHETIC = [
