@@ -40,7 +40,8 @@ def test_paper_variants_are_at_maxdisp_192(tmp_path):
 def test_data_options_build_datamodules(tmp_path, name):
     cfg = compose_config("train", [f"data={name}", "data.root=/nonexistent/root"], tmp_path)
     datamodule = hydra.utils.instantiate(cfg.data)
-    assert hasattr(datamodule, "test_dataloader")
+    assert datamodule.batch_size == cfg.data.batch_size
+    assert datamodule.factories["test"] is not None  # every option can be evaluated
     if cfg.data.root is not None:
         assert str(datamodule.root) == "/nonexistent/root"
 
@@ -100,6 +101,15 @@ def test_paper_recipes(tmp_path):
 def test_remaining_groups_compose(tmp_path, group):
     for name in options(group):
         cfg = compose_config("train", [f"{group}={name}"], tmp_path)
+        if group == "debug":
+            assert (
+                cfg.trainer.fast_dev_run is True
+                if name == "fdr"
+                else "fast_dev_run" not in cfg.trainer
+            )
+        if group == "trainer":
+            assert cfg.trainer._target_ == "lightning.pytorch.Trainer"
+            assert cfg.trainer.get("strategy") == ("ddp" if name.startswith("ddp") else None)
         if group == "trainer" and name in ("default", "cpu"):
             trainer = hydra.utils.instantiate(cfg.trainer, logger=False, enable_checkpointing=False)
             assert trainer.max_epochs == cfg.trainer.max_epochs

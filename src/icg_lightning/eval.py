@@ -18,9 +18,10 @@ from omegaconf import DictConfig
 
 from icg_lightning.checkpoints import build_network, load_checkpoint
 from icg_lightning.module import StereoLitModule
-from icg_lightning.train import _eval_trainer_kwargs, data_option_name
 from icg_lightning.utils import (
     benchmark_config,
+    data_option_name,
+    eval_trainer_kwargs,
     evaluate_benchmark,
     flush_denormals,
     task_wrapper,
@@ -45,7 +46,7 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
     results: dict[str, dict[str, float]] = {}
     for name in names:
         data_cfg = cfg.data if name is None else benchmark_config(cfg, name)
-        metrics, _ = evaluate_benchmark(module, data_cfg, _eval_trainer_kwargs(cfg))
+        metrics, _ = evaluate_benchmark(module, data_cfg, eval_trainer_kwargs(cfg))
         results[name or data_option_name()] = metrics
     write_results(results, cfg.paths.output_dir)
     for name, r in results.items():

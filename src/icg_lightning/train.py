@@ -19,12 +19,13 @@ from typing import Any
 import hydra
 import lightning.pytorch as pl
 import torch
-from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from icg_lightning.checkpoints import load_checkpoint, network_state_dict
 from icg_lightning.utils import (
     benchmark_config,
+    data_option_name,
+    eval_trainer_kwargs,
     evaluate_benchmark,
     flush_denormals,
     instantiate_list,
@@ -34,22 +35,6 @@ from icg_lightning.utils import (
 )
 
 log = logging.getLogger(__name__)
-
-
-def data_option_name() -> str:
-    """The chosen ``data=`` option (e.g. ``synthetic``), or ``data`` outside a Hydra run."""
-    try:
-        return HydraConfig.get().runtime.choices.get("data") or "data"
-    except ValueError:
-        return "data"
-
-
-def _eval_trainer_kwargs(cfg: DictConfig) -> dict[str, Any]:
-    keys = ("accelerator", "precision", "limit_test_batches", "fast_dev_run")
-    kwargs = {k: cfg.trainer[k] for k in keys if k in cfg.trainer}
-    kwargs["devices"] = 1  # metrics of a single process: no DDP duplication at test time
-    kwargs["default_root_dir"] = cfg.paths.output_dir
-    return kwargs
 
 
 @task_wrapper
@@ -105,10 +90,9 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         results: dict[str, dict[str, float]] = {}
         names = [data_option_name()] + list(cfg.get("test_benchmarks") or [])
         for name in names:
-            data_cfg = cfg.data if name == names[0] else benchmark_config(cfg, name)
-            bench_metrics, bench_dm = evaluate_benchmark(
-                module, data_cfg, _eval_trainer_kwargs(cfg)
-            )
+            # the first benchmark is the data module just trained on: it is not built again
+            data = datamodule if name == names[0] else benchmark_config(cfg, name)
+            bench_metrics, bench_dm = evaluate_benchmark(module, data, eval_trainer_kwargs(cfg))
             results[name] = bench_metrics
             if not cfg.trainer.get("fast_dev_run"):
                 save_prediction_picture(module, bench_dm, out_dir / "predictions" / f"{name}.png")

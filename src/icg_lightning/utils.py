@@ -13,6 +13,7 @@ import hydra
 import lightning.pytorch as pl
 import numpy as np
 import torch
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from icg_lightning.data.io import write_image, write_pfm
@@ -28,6 +29,8 @@ __all__ = [
     "task_wrapper",
     "instantiate_list",
     "benchmark_config",
+    "data_option_name",
+    "eval_trainer_kwargs",
     "evaluate_benchmark",
     "write_results",
     "save_prediction_picture",
@@ -86,16 +89,35 @@ def benchmark_config(cfg: DictConfig, name: str) -> DictConfig:
 
 
 def evaluate_benchmark(
-    module: pl.LightningModule, data_cfg: DictConfig, trainer_kwargs: dict[str, Any]
+    module: pl.LightningModule,
+    data: DictConfig | pl.LightningDataModule,
+    trainer_kwargs: dict[str, Any],
 ) -> tuple[dict[str, float], pl.LightningDataModule]:
-    """Run ``trainer.test`` of ``module`` on one data config; the logged ``test*/`` metrics."""
-    datamodule = hydra.utils.instantiate(data_cfg)
+    """Run ``trainer.test`` of ``module`` on a data module (or its config); the ``test*/`` metrics."""
+    datamodule = data if isinstance(data, pl.LightningDataModule) else hydra.utils.instantiate(data)
     trainer = pl.Trainer(logger=False, enable_checkpointing=False, **trainer_kwargs)
     results = trainer.test(module, datamodule=datamodule, verbose=False)
     merged: dict[str, float] = {}
     for r in results:
         merged.update({k: float(v) for k, v in r.items()})
     return merged, datamodule
+
+
+def data_option_name() -> str:
+    """The chosen ``data=`` option (e.g. ``synthetic``), or ``data`` outside a Hydra run."""
+    try:
+        return HydraConfig.get().runtime.choices.get("data") or "data"
+    except ValueError:
+        return "data"
+
+
+def eval_trainer_kwargs(cfg: DictConfig) -> dict[str, Any]:
+    """Trainer arguments for testing: the run's hardware and limits, one device."""
+    keys = ("accelerator", "precision", "limit_test_batches", "fast_dev_run")
+    kwargs = {k: cfg.trainer[k] for k in keys if k in cfg.trainer}
+    kwargs["devices"] = 1  # metrics of a single process: no DDP duplication at test time
+    kwargs["default_root_dir"] = cfg.paths.output_dir
+    return kwargs
 
 
 def write_results(results: dict[str, dict[str, float]], out_dir: str | Path) -> Path:
