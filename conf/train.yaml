@@ -43,3 +43,4 @@ module:
   eval_max_disp: 192 # metrics on valid & gt < eval_max_disp (SceneFlow protocol)
   eval_pad_multiple: 32 # test-time padding (replicate), cropped back before the metrics
   image_log_every_n_steps: 200 # TensorBoard pictures (left, GT, prediction, error)
+  grad_ratio_every_n_steps: 50 # log train/grad_ratio_<term>: ICG gradient on the unary features over L_disp's

@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
-from icg_lightning.icg import IntraDecoder, focal_loss, intra_loss
-from icg_lightning.icg.intra import check_resolution
+from icg_lightning.icg import ICG, IntraDecoder, focal_loss, intra_loss
+from icg_lightning.icg.intra import check_resolution, keypoint_map
 
 torch.set_num_threads(2)
 
@@ -75,3 +75,51 @@ def test_pixel_shuffle_places_cell_channels_row_major():
 def test_resolution_check_message():
     with pytest.raises(ValueError, match=r"interest map is \(30, 64\).*give \(32, 64\)"):
         check_resolution(torch.zeros(1, 4, 8, 16), torch.zeros(1, 1, 30, 64), 4)
+
+
+def test_focal_loss_normalised_by_positives_by_hand():
+    ln3 = math.log(3.0)
+    # image 0: the 2x2 of the test above (2 positives); image 1: all zero logits, no positive.
+    logits = torch.tensor([[[[0.0, ln3], [-ln3, ln3]]], [[[0.0, 0.0], [0.0, 0.0]]]])
+    target = torch.tensor([[[[1.0, 0.0], [0.0, 1.0]]], [[[0.0, 0.0], [0.0, 0.0]]]])
+    image0 = _focal(0.5, 0.25) + _focal(0.25, 0.75) + _focal(0.75, 0.75) + _focal(0.75, 0.25)
+    image1 = 4 * _focal(0.5, 0.75)
+    per_pixel = focal_loss(logits, target, normalize="pixels").item()
+    assert per_pixel == pytest.approx((image0 / 4 + image1 / 4) / 2, rel=1e-6)
+    # RetinaNet: each image's sum over its positives, at least 1 (image 1 divides by 1).
+    per_positive = focal_loss(logits, target, normalize="positives").item()
+    assert per_positive == pytest.approx((image0 / 2 + image1 / 1) / 2, rel=1e-6)
+    with pytest.raises(ValueError, match="normalize"):
+        focal_loss(logits, target, normalize="anchors")
+
+
+def test_keypoint_map_marks_rounded_valid_keypoints_once():
+    kpts = torch.tensor([[[1.4, 0.6], [1.6, 0.6], [3.0, 2.0], [9.0, 9.0]]])
+    mask = torch.tensor([[True, True, True, False]])
+    m = keypoint_map(kpts, mask, height=3, width=4)
+    assert m.shape == (1, 1, 3, 4)
+    # (1.4, 0.6) -> col 1 row 1; (1.6, 0.6) -> col 2 row 1; (3, 2); the padded one is not drawn.
+    assert m[0, 0].nonzero().tolist() == [[1, 1], [1, 2], [2, 3]]
+    assert m.max() == 1.0
+
+
+@pytest.mark.parametrize("target", ["interest", "keypoints"])
+def test_icg_intra_target_option(target):
+    icg = ICG(16, intra_layers=1, lambda_cross_soft=0, lambda_cross_hard=0, intra_target=target)
+    interest = torch.zeros(1, 1, 16, 32)
+    interest[0, 0, 2:6, 3:9] = 1.0  # a dense pre-NMS blob around the one keypoint (4, 5)
+    teacher = {
+        "interest_l": interest,
+        "interest_r": interest,
+        "keypoints_l": torch.tensor([[[5.0, 4.0]]]),
+        "keypoints_r": torch.tensor([[[5.0, 4.0]]]),
+        "kp_mask_l": torch.tensor([[True]]),
+        "kp_mask_r": torch.tensor([[True]]),
+    }
+    target_l, _ = icg.intra_targets(teacher)
+    expected = 24.0 if target == "interest" else 1.0
+    assert target_l.sum().item() == expected
+    _, stats = icg(torch.rand(1, 16, 4, 8), torch.rand(1, 16, 4, 8), teacher, {})
+    assert stats["interest_fraction"].item() == pytest.approx(expected / (16 * 32))
+    with pytest.raises(ValueError, match="intra_target"):
+        ICG(16, intra_target="nms")

@@ -173,3 +173,47 @@ def test_interrupted_generation_is_redone(tmp_path):
     ensure_synthetic(root, **kwargs)
     assert (root / MANIFEST_NAME).is_file() and png.stat().st_mtime_ns != stamp
     assert not (root / ".synthetic-tmp-dead").exists()
+
+
+def test_concurrent_generation_into_one_root(tmp_path, monkeypatch):
+    # Runs of a sweep or a study started together: one generates, the others wait for it.
+    import threading
+
+    import icg_lightning.data.synthetic as synthetic
+
+    made = []
+    real_make_pair = synthetic.make_pair
+
+    def counting_make_pair(*args, **kwargs):
+        made.append(args[0])
+        return real_make_pair(*args, **kwargs)
+
+    monkeypatch.setattr(synthetic, "make_pair", counting_make_pair)
+
+    settings = dict(num_train=12, num_test=2, height=32, width=64, max_disp=12, progress=False)
+    errors = []
+
+    def generate():
+        try:
+            ensure_synthetic(tmp_path, **settings)
+        except Exception as error:  # noqa: BLE001 - collected for the assertion
+            errors.append(error)
+
+    import time
+
+    threads = [threading.Thread(target=generate) for _ in range(3)]
+    threads[0].start()
+    # The others start while the first is writing into its temporary folder (the case that
+    # once deleted a running generation's folder).
+    deadline = time.time() + 10
+    while not list(tmp_path.glob(".synthetic-tmp-*")) and time.time() < deadline:
+        time.sleep(0.005)
+    for t in threads[1:]:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    assert len(made) == 14  # generated once, not once per caller
+    assert json.loads((tmp_path / MANIFEST_NAME).read_text())["pairs"] == 14
+    assert len(SceneFlowDataset(tmp_path, "train", subsets=["FlyingThings3D"])) == 12
+    assert not list(tmp_path.glob(".synthetic-tmp-*"))

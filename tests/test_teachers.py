@@ -209,9 +209,14 @@ def test_default_teacher_batch_with_blank_image(aliked, motorcycle):
     }
     counts = out["kp_mask_l"].sum(1).tolist()
     assert counts[0] > 100 and counts[1] < 20  # the blank image: only its fallback maxima
+    # The pre-NMS map: more than the keypoints on texture (measured 528 pixels, 1.6 %, for 127
+    # keypoints), exactly the fallback keypoints on the blank image (no score above 0.2).
+    positives = out["interest_l"].sum((1, 2, 3))
+    assert positives[0] > 3 * counts[0] and 0.005 < positives[0] / (128 * 256) < 0.04
+    assert positives[1] == counts[1]
     for side in ("l", "r"):
         mask, kpts = out[f"kp_mask_{side}"], out[f"keypoints_{side}"]
-        assert torch.equal(out[f"interest_{side}"].sum((1, 2, 3)), mask.sum(1).float())
+        assert (out[f"interest_{side}"].sum((1, 2, 3)) >= mask.sum(1).float()).all()
         assert kpts[~mask].abs().sum() == 0 and out[f"scores_{side}"][~mask].sum() == 0
         for b in range(2):
             x, y = kpts[b][mask[b]].round().long().unbind(-1)
@@ -246,9 +251,20 @@ def test_default_teacher_motorcycle_full_resolution(motorcycle):
     # Measured (741x500, K=2048, 1320 / 1384 keypoints): 945 mutual matches, 837 with finite
     # GT, 82.6 % of those within 1 px. ~7 s on one thread, so it stays in the default suite.
     left, right, disp = motorcycle
-    out = AlikedLightGlue(max_keypoints=2048)(left, right)
+    teacher = AlikedLightGlue(max_keypoints=2048)
+    out = teacher(left, right)
     matches, within = disparity_agreement(out, disp, tolerance=1.0)
     assert matches >= 500 and within >= 0.75, (matches, within)
+    # The paper's interest map (before NMS, score > 0.2): measured 1.44 % of the 741x500 left
+    # pixels, 4x the 0.36 % that the 1320 keypoints' own pixels make.
+    fraction = out["interest_l"].mean().item()
+    keypoint_fraction = out["kp_mask_l"].sum().item() / left[0, 0].numel()
+    assert 0.012 < fraction < 0.017 and fraction > 3 * keypoint_fraction, fraction
+    # Without the union with the keypoint pixels, the thresholded map already holds 99.9 % of
+    # them (ALIKED's sub-pixel refinement moves the rest off their maximum's pixel).
+    (feats,) = teacher.detect(teacher.prepare(left))
+    x, y = feats.keypoints.round().long().unbind(-1)
+    assert feats.interest[y.clamp(max=499), x.clamp(max=740)].float().mean() > 0.99
 
 
 # ---------------------------------------------------------------------------------- weights
@@ -422,7 +438,41 @@ def test_superpoint_superglue_random_weights_valid_assignment():
         assert torch.allclose(a[:-1][ml].sum(1), torch.ones(int(ml.sum())), atol=1e-3)
         assert torch.allclose(a[:, :-1][:, mr].sum(0), torch.ones(int(mr.sum())), atol=1e-5)
         assert a[:-1][~ml].sum() == 0 and a[:, :-1][:, ~mr].sum() == 0
-        assert torch.equal(out["interest_l"][b].sum(), ml.sum().float())
+        x, y = out["keypoints_l"][b][ml].round().long().unbind(-1)
+        assert out["interest_l"][b, 0, y, x].eq(1).all()
+        assert out["interest_l"][b].sum() >= ml.sum()
+
+
+def test_superpoint_interest_map_is_the_heatmap_before_nms():
+    torch.manual_seed(0)
+    sp = SuperPoint(max_keypoints=20, detection_threshold=0.015, nms_radius=2, remove_borders=4)
+    images = torch.rand(2, 1, 40, 48)
+    dense, _ = sp.dense(images)
+    feats = sp(images)
+    for b, f in enumerate(feats):
+        expected = dense[b] > 0.015
+        expected[:4] = expected[-4:] = False
+        expected[:, :4] = expected[:, -4:] = False
+        assert torch.equal(f.interest, expected)
+        assert f.interest.sum() > len(f.scores)  # NMS and top-K keep fewer than the map holds
+        x, y = f.keypoints.long().unbind(-1)
+        assert f.interest[y, x].all()  # integer keypoints at maxima above the threshold
+
+
+def test_interest_map_resized_to_input_pixels():
+    # A teacher at half size: teacher pixel (row 1, col 2) covers input rows 2-3, cols 4-5.
+    class Dense(FakeTeacher):
+        def detect(self, images):
+            interest = torch.zeros(images.shape[-2:], dtype=torch.bool)
+            interest[1, 2] = True
+            one = LocalFeatures(
+                torch.tensor([[2.0, 1.0]]), torch.ones(1), torch.ones(1, 4), interest
+            )
+            return [one] * len(images)
+
+    out = Dense([], max_keypoints=2, resize=0.5)(torch.rand(1, 3, 8, 12), torch.rand(1, 3, 8, 12))
+    assert out["interest_l"][0, 0].nonzero().tolist() == [[2, 4], [2, 5], [3, 4], [3, 5]]
+    assert out["keypoints_l"][0, 0].tolist() == [4.5, 2.5]  # rounds to (4, 2): inside the map
 
 
 # ---------------------------------------------------------------------------------- configs

@@ -16,3 +16,5 @@ unmatched_tol: 5.0 # px: no right keypoint within this distance proves a keypoin
 dense_gt: null # null: decided per image from the valid fraction (sparse GT never labels right points unmatched)
 focal_alpha: 0.25
 focal_gamma: 2.0
+intra_target: interest # the teacher map before NMS (paper 3.1); `keypoints`: the post-NMS keypoints only
+focal_normalize: pixels # the mean focal loss; `positives`: each image's sum over its positives (RetinaNet)

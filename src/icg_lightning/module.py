@@ -51,6 +51,9 @@ class StereoLitModule(pl.LightningModule):
         eval_max_disp: metrics are computed on ``valid & gt < eval_max_disp``.
         eval_pad_multiple: validation/test inputs are padded to this multiple (replicate).
         image_log_every_n_steps: TensorBoard pictures every N training steps (0: never).
+        grad_ratio_every_n_steps: every N training steps, log for each enabled ICG term the
+            norm of its weighted gradient on the unary features over that of ``L_disp``
+            (``train/grad_ratio_<term>``; see :meth:`gradient_ratios`). 0: never.
     """
 
     def __init__(
@@ -64,6 +67,7 @@ class StereoLitModule(pl.LightningModule):
         eval_max_disp: float = 192,
         eval_pad_multiple: int = 32,
         image_log_every_n_steps: int = 200,
+        grad_ratio_every_n_steps: int = 50,
     ) -> None:
         super().__init__()
         self.net = net
@@ -90,6 +94,11 @@ class StereoLitModule(pl.LightningModule):
         self.eval_max_disp = eval_max_disp
         self.eval_pad_multiple = eval_pad_multiple
         self.image_log_every_n_steps = image_log_every_n_steps
+        if grad_ratio_every_n_steps < 0:
+            raise ValueError(
+                f"grad_ratio_every_n_steps must be >= 0, got {grad_ratio_every_n_steps}"
+            )
+        self.grad_ratio_every_n_steps = grad_ratio_every_n_steps
         # The resolved model config, stored in checkpoints so eval/export rebuild the bare net.
         self.model_config: dict | None = None
         # one metric per eval loader (and per pixel subset at test), created on first use
@@ -116,28 +125,64 @@ class StereoLitModule(pl.LightningModule):
 
         Returns:
             ``(losses, stats, out)``: ``losses`` has ``total``, ``disp`` and each enabled ICG term
-            (unweighted); ``stats`` the ICG heads' detached counters; ``out`` the network output.
+            (unweighted); ``stats`` the ICG heads' detached counters; ``out`` the network output
+            plus ``unary_l`` / ``unary_r``, the unary features ``[B,C,H/4,W/4]`` the heads read
+            (for :meth:`gradient_ratios`).
         """
         left, right = batch["left"], batch["right"]
         feats_l, feats_r = self.net.features(left, right)
-        out = self.net.decode(feats_l, feats_r, left, right)
+        out = dict(self.net.decode(feats_l, feats_r, left, right))
+        out["unary_l"], out["unary_r"] = unary_features(feats_l), unary_features(feats_r)
         losses = {"disp": self.net.disparity_loss(out, batch["disp"], batch["valid"])}
         total = losses["disp"]
         stats: dict[str, Any] = {}
         if self.icg is not None:
             teacher_out = self.run_teacher(left, right) if self.icg.needs_teacher else None
-            icg_losses, stats = self.icg(
-                unary_features(feats_l), unary_features(feats_r), teacher_out, batch
-            )
+            icg_losses, stats = self.icg(out["unary_l"], out["unary_r"], teacher_out, batch)
             for name, value in icg_losses.items():
                 losses[name] = value
                 total = total + self.icg.weights[name] * value
         losses["total"] = total
         return losses, stats, out
 
+    def gradient_ratios(
+        self, losses: dict[str, Tensor], out: dict[str, Tensor]
+    ) -> dict[str, Tensor]:
+        """``||d(lambda_k L_k)/dF|| / ||dL_disp/dF||`` for each enabled ICG term ``k``.
+
+        ``F`` is the pair of unary features (left and right together, one norm). Each gradient
+        is a ``torch.autograd.grad`` on the features with the graph kept, so it backpropagates
+        only from the loss to ``F`` (the heads for an ICG term, the cost volume and aggregation
+        for ``L_disp``) and never through the backbone: no second full backward. The ratio says
+        how hard each term pulls on the shared features compared with the disparity loss, the
+        quantity the loss weights balance.
+
+        Returns:
+            ``{"grad_ratio_<term>": 0-dim tensor}`` (empty without ICG terms).
+        """
+        if self.icg is None or not self.icg.weights:
+            return {}
+        features = [out["unary_l"], out["unary_r"]]
+
+        def norm(loss: Tensor) -> Tensor:
+            grads = torch.autograd.grad(loss, features, retain_graph=True, allow_unused=True)
+            squares = [g.float().pow(2).sum() for g in grads if g is not None]
+            return torch.stack(squares).sum().sqrt() if squares else loss.new_zeros(())
+
+        reference = norm(losses["disp"]).clamp(min=torch.finfo(torch.float32).tiny)
+        return {
+            f"grad_ratio_{name}": (norm(weight * losses[name]) / reference).detach()
+            for name, weight in self.icg.weights.items()
+            if name in losses
+        }
+
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
         losses, stats, out = self.compute_losses(batch)
         bs = batch["left"].shape[0]
+        every = self.grad_ratio_every_n_steps
+        if every and self.global_step % every == 0 and torch.is_grad_enabled():
+            for name, value in self.gradient_ratios(losses, out).items():
+                self.log(f"train/{name}", value, batch_size=bs)
         for name, value in losses.items():
             self.log(f"train/loss_{name}", value.detach(), prog_bar=name == "total", batch_size=bs)
         for name, value in stats.items():

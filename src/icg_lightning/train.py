@@ -37,19 +37,31 @@ from icg_lightning.utils import (
 log = logging.getLogger(__name__)
 
 
-@task_wrapper
-def train(cfg: DictConfig) -> dict[str, Any]:
-    """Fit and test according to ``cfg``; returns the collected metrics."""
-    flush_denormals()
-    if cfg.get("seed") is not None:
-        pl.seed_everything(cfg.seed, workers=True)
-    out_dir = Path(cfg.paths.output_dir)
+def build(cfg: DictConfig) -> tuple[pl.LightningDataModule, pl.LightningModule]:
+    """The data module and the LightningModule of a run, built so that runs can be paired.
 
+    Two runs with the same ``seed`` that differ only in their losses (``icg=none`` against
+    ``icg=full``, say) get the same network initialisation and the same training batches:
+
+    * the network is built first, right after seeding, before the teacher or the ICG heads
+      draw any random numbers;
+    * the global generator is seeded again once everything is built, so what runs later does
+      not depend on how many numbers the heads consumed;
+    * the training loader shuffles and seeds its workers from its own generator, seeded by
+      ``seed`` (``StereoDataModule(seed=...)``), never from the global one.
+
+    ``tests/test_study.py`` asserts both equalities.
+    """
+    seed = cfg.get("seed")
+    if seed is not None:
+        pl.seed_everything(seed, workers=True)
+    log.info("model: %s", cfg.model._target_)
+    net = hydra.utils.instantiate(cfg.model)
     log.info("data: %s", cfg.data._target_)
-    datamodule: pl.LightningDataModule = hydra.utils.instantiate(cfg.data)
+    data_kwargs = {"seed": seed} if seed is not None and cfg.data.get("seed") is None else {}
+    datamodule: pl.LightningDataModule = hydra.utils.instantiate(cfg.data, **data_kwargs)
     log.info(
-        "module: net=%s teacher=%s icg=%s",
-        cfg.model._target_,
+        "module: teacher=%s icg=%s",
         cfg.teacher._target_ if cfg.get("teacher") else None,
         cfg.icg._target_ if cfg.get("icg") else None,
     )
@@ -58,12 +70,23 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         log.info("icg=none: the teacher is not built")
         with open_dict(cfg):
             cfg.module.teacher = None
-    module: pl.LightningModule = hydra.utils.instantiate(cfg.module)
+    module: pl.LightningModule = hydra.utils.instantiate(cfg.module, net=net)
     module.model_config = OmegaConf.to_container(cfg.model, resolve=True)
     if cfg.get("init_from"):
         weights = network_state_dict(load_checkpoint(cfg.init_from))
         module.net.load_state_dict(weights, strict=True)
         log.info("network initialised from %s", cfg.init_from)
+    if seed is not None:
+        pl.seed_everything(seed, workers=True)
+    return datamodule, module
+
+
+@task_wrapper
+def train(cfg: DictConfig) -> dict[str, Any]:
+    """Fit and test according to ``cfg``; returns the collected metrics."""
+    flush_denormals()
+    out_dir = Path(cfg.paths.output_dir)
+    datamodule, module = build(cfg)
     n_net = sum(p.numel() for p in module.net.parameters())
     n_icg = sum(p.numel() for p in module.icg.parameters()) if module.icg is not None else 0
     log.info("parameters: network %d, ICG heads %d (dropped at inference)", n_net, n_icg)

@@ -22,6 +22,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import lightning as L
+import torch
 from torch.utils.data import DataLoader, Dataset
 
 __all__ = ["StereoDataModule"]
@@ -45,6 +46,13 @@ class StereoDataModule(L.LightningDataModule):
         num_workers: loader worker processes.
         pin_memory: pin host memory (useful on GPU).
         persistent_workers: keep workers between epochs; default: when ``num_workers > 0``.
+        seed: seeds the training loader's own generator, which draws the shuffling order and
+            the workers' base seed (hence the random crops). ``None``: torch's global
+            generator, as a plain DataLoader does. With a seed, the training data stream
+            depends on nothing else: two runs whose models consume different amounts of
+            randomness (with and without ICG heads) still see the same batches in the same
+            order with the same crops, which is what makes a paired study paired.
+            ``python -m icg_lightning.train`` passes the run's ``seed``.
     """
 
     def __init__(
@@ -59,6 +67,7 @@ class StereoDataModule(L.LightningDataModule):
         num_workers: int = 2,
         pin_memory: bool = False,
         persistent_workers: bool | None = None,
+        seed: int | None = None,
     ) -> None:
         super().__init__()
         self.root = None if root is None else str(root)
@@ -69,6 +78,7 @@ class StereoDataModule(L.LightningDataModule):
         self.persistent_workers = (
             self.num_workers > 0 if persistent_workers is None else bool(persistent_workers)
         )
+        self.seed = None if seed is None else int(seed)
         self.datasets: dict[str, dict[str, Dataset]] = {}
 
     def prepare_data(self) -> None:
@@ -105,6 +115,9 @@ class StereoDataModule(L.LightningDataModule):
         return self.datasets[split]
 
     def _loader(self, dataset: Dataset, batch_size: int, train: bool) -> DataLoader:
+        generator = None
+        if train and self.seed is not None:
+            generator = torch.Generator().manual_seed(self.seed)
         return DataLoader(
             dataset,
             batch_size=batch_size,
@@ -113,6 +126,7 @@ class StereoDataModule(L.LightningDataModule):
             num_workers=self.num_workers,
             pin_memory=self.pin_memory,
             persistent_workers=self.persistent_workers and self.num_workers > 0,
+            generator=generator,
         )
 
     def _eval_loaders(self, split: str):

@@ -24,6 +24,7 @@ belongs to exactly one surface and the ground truth stays exact.
 
 from __future__ import annotations
 
+import fcntl
 import functools
 import json
 import logging
@@ -314,33 +315,54 @@ def ensure_synthetic(root, num_train: int = 400, num_test: int = 40, height: int
                 if isinstance(num_shapes, int) else [int(n) for n in num_shapes],
                 "frames_per_sequence": int(frames_per_sequence)}  # fmt: skip
     manifest = _settings_path(root)
+    if _up_to_date(root, settings):
+        return root
+    root.mkdir(parents=True, exist_ok=True)
+    # Several runs started at once on one root (a sweep, a study) must not generate into each
+    # other's folders: the first takes the lock and generates, the others wait, then find the
+    # set up to date.
+    with open(root / ".synthetic.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if _up_to_date(root, settings):
+            return root
+        for stale in root.glob(".synthetic-tmp-*"):  # left behind by an interrupted run
+            shutil.rmtree(stale, ignore_errors=True)
+        log.info("generating synthetic stereo set in %s: %s", root, settings)
+        tmp = Path(tempfile.mkdtemp(prefix=".synthetic-tmp-", dir=root))
+        jobs = [("TRAIN", 0, i) for i in range(num_train)] + [
+            ("TEST", 1, i) for i in range(num_test)
+        ]
+        for split, split_id, i in tqdm(jobs, desc="synthetic stereo", disable=not progress):
+            pair = make_pair((seed, split_id, i), height, width, max_disp, num_shapes=num_shapes)
+            seq = f"{i // frames_per_sequence:04d}"
+            name = f"{6 + i % frames_per_sequence:04d}"
+            for view in ("left", "right"):
+                rel = Path(split, "A", seq, view)
+                write_image(
+                    tmp / "FlyingThings3D/frames_finalpass" / rel / f"{name}.png", pair[view]
+                )
+                write_pfm(
+                    tmp / "FlyingThings3D/disparity" / rel / f"{name}.pfm", pair[f"disp_{view}"]
+                )
+        manifest.unlink(missing_ok=True)  # from here on the old set is no longer "complete"
+        if (root / "FlyingThings3D").exists():
+            os.replace(root / "FlyingThings3D", tmp / "old")
+        os.replace(tmp / "FlyingThings3D", root / "FlyingThings3D")
+        (tmp / MANIFEST_NAME).write_text(json.dumps({"settings": settings, "pairs": len(jobs)}))
+        os.replace(tmp / MANIFEST_NAME, manifest)
+        shutil.rmtree(tmp, ignore_errors=True)
+    log.info("synthetic set ready: %d train / %d test pairs in %s", num_train, num_test, root)
+    return root
+
+
+def _up_to_date(root: Path, settings: dict) -> bool:
+    """Whether ``root`` holds a complete set generated with exactly ``settings``."""
+    manifest = _settings_path(root)
     if manifest.is_file() and (root / "FlyingThings3D").is_dir():
         try:
             if json.loads(manifest.read_text()).get("settings") == settings:
                 log.info("synthetic set up to date in %s", root)
-                return root
+                return True
         except json.JSONDecodeError:
             pass
-    root.mkdir(parents=True, exist_ok=True)
-    for stale in root.glob(".synthetic-tmp-*"):  # left behind by an interrupted run
-        shutil.rmtree(stale, ignore_errors=True)
-    log.info("generating synthetic stereo set in %s: %s", root, settings)
-    tmp = Path(tempfile.mkdtemp(prefix=".synthetic-tmp-", dir=root))
-    jobs = [("TRAIN", 0, i) for i in range(num_train)] + [("TEST", 1, i) for i in range(num_test)]
-    for split, split_id, i in tqdm(jobs, desc="synthetic stereo", disable=not progress):
-        pair = make_pair((seed, split_id, i), height, width, max_disp, num_shapes=num_shapes)
-        seq = f"{i // frames_per_sequence:04d}"
-        name = f"{6 + i % frames_per_sequence:04d}"
-        for view in ("left", "right"):
-            rel = Path(split, "A", seq, view)
-            write_image(tmp / "FlyingThings3D/frames_finalpass" / rel / f"{name}.png", pair[view])
-            write_pfm(tmp / "FlyingThings3D/disparity" / rel / f"{name}.pfm", pair[f"disp_{view}"])
-    manifest.unlink(missing_ok=True)  # from here on the old set is no longer "complete"
-    if (root / "FlyingThings3D").exists():
-        os.replace(root / "FlyingThings3D", tmp / "old")
-    os.replace(tmp / "FlyingThings3D", root / "FlyingThings3D")
-    (tmp / MANIFEST_NAME).write_text(json.dumps({"settings": settings, "pairs": len(jobs)}))
-    os.replace(tmp / MANIFEST_NAME, manifest)
-    shutil.rmtree(tmp, ignore_errors=True)
-    log.info("synthetic set ready: %d train / %d test pairs in %s", num_train, num_test, root)
-    return root
+    return False

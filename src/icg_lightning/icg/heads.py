@@ -16,7 +16,14 @@ from torch import Tensor, nn
 
 from ..models import unary_features
 from .cross import CrossDecoder
-from .intra import IntraDecoder, check_resolution, intra_loss
+from .intra import (
+    FOCAL_NORMALIZATIONS,
+    INTRA_TARGETS,
+    IntraDecoder,
+    check_resolution,
+    intra_loss,
+    keypoint_map,
+)
 from .losses import cross_hard_loss, cross_soft_loss, match_precision
 from .matching import batched_ground_truth
 
@@ -70,6 +77,10 @@ class ICG(nn.Module):
         match_tol, unmatched_tol: ground-truth matching tolerances in input pixels.
         dense_gt: GT density for unmatched-right labels; ``None`` derives it per image.
         focal_alpha, focal_gamma: focal-loss parameters of ``L_intra``.
+        intra_target: ``"interest"`` (default): the teacher's interest map before NMS, the
+            paper's ``M``; ``"keypoints"``: only the pixels of the kept post-NMS keypoints.
+        focal_normalize: ``"pixels"`` (the paper's mean focal loss) or ``"positives"``
+            (RetinaNet's: each image's sum over its number of positives).
     """
 
     def __init__(
@@ -90,8 +101,17 @@ class ICG(nn.Module):
         dense_gt: bool | None = None,
         focal_alpha: float = 0.25,
         focal_gamma: float = 2.0,
+        intra_target: str = "interest",
+        focal_normalize: str = "pixels",
     ) -> None:
         super().__init__()
+        if intra_target not in INTRA_TARGETS:
+            raise ValueError(f"intra_target must be one of {INTRA_TARGETS}, got {intra_target!r}")
+        if focal_normalize not in FOCAL_NORMALIZATIONS:
+            raise ValueError(
+                f"focal_normalize must be one of {FOCAL_NORMALIZATIONS}, got {focal_normalize!r}"
+            )
+        self.intra_target, self.focal_normalize = intra_target, focal_normalize
         for name, value in (
             ("lambda_intra", lambda_intra),
             ("lambda_cross_soft", lambda_cross_soft),
@@ -151,22 +171,26 @@ class ICG(nn.Module):
             ``losses`` (subset of ``intra``, ``cross_soft``, ``cross_hard``; scalars with grad) and
             ``stats`` (0-dim detached tensors: ``keypoints``, ``gt_matches``, ``gt_unmatched_l``,
             ``gt_unmatched_r`` per image, ``student_precision``/``student_recall`` and
-            ``teacher_precision``/``teacher_recall`` of mutual-argmax matches against the GT).
+            ``teacher_precision``/``teacher_recall`` of mutual-argmax matches against the GT;
+            ``interest_fraction``, the positive fraction of the ``L_intra`` target).
         """
         f_l, f_r = unary_features(feats_l), unary_features(feats_r)
         losses: dict[str, Tensor] = {}
         stats: dict[str, Tensor] = {}
         if self.intra is not None:
-            check_resolution(f_l, teacher_out["interest_l"], self.feature_stride)
+            target_l, target_r = self.intra_targets(teacher_out)
+            check_resolution(f_l, target_l, self.feature_stride)
             logits_l, logits_r = self.intra(f_l), self.intra(f_r)
             losses["intra"] = intra_loss(
                 logits_l,
                 logits_r,
-                teacher_out["interest_l"],
-                teacher_out["interest_r"],
+                target_l,
+                target_r,
                 self.focal_alpha,
                 self.focal_gamma,
+                self.focal_normalize,
             )
+            stats["interest_fraction"] = 0.5 * (target_l.mean() + target_r.mean()).detach()
         if self.cross is not None:
             missing = [key for key in _TEACHER_KEYS_CROSS if key not in teacher_out]
             if missing:
@@ -208,6 +232,21 @@ class ICG(nn.Module):
                 self._match_stats(log_p, teacher_out["assignment"], target, mask_l, mask_r)
             )
         return losses, stats
+
+    def intra_targets(self, teacher_out: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The ``L_intra`` targets ``[B,1,H,W]`` of both views, as ``intra_target`` says."""
+        if self.intra_target == "interest":
+            return teacher_out["interest_l"], teacher_out["interest_r"]
+        height, width = teacher_out["interest_l"].shape[-2:]
+        return tuple(
+            keypoint_map(
+                teacher_out[f"keypoints_{side}"],
+                teacher_out[f"kp_mask_{side}"].bool(),
+                height,
+                width,
+            )
+            for side in ("l", "r")
+        )
 
     @staticmethod
     @torch.no_grad()

@@ -1,8 +1,11 @@
 """Intra-view decoder ``D_intra`` and the intra-view focal loss (paper section 3.1).
 
 The decoder reads the stride-``s`` unary features of one view and predicts interest-point logits
-at input resolution; the teacher's interest map ``M`` (1 at its NMS keypoints, 0 elsewhere) is the
-target. The paper only says "a stack of two bottleneck convolutional blocks"; the block used here
+at input resolution. The target is the teacher's interest map ``M`` before NMS (paper 3.1: the
+keypoints are "filtered from M by non maximum suppression"): every pixel whose detector score
+passes the detection threshold (``icg.intra_target=interest``, the default). The map of the kept
+post-NMS keypoints alone (``icg.intra_target=keypoints``, :func:`keypoint_map`) is 0.2 % positive
+on a training crop and stays available for comparison. The paper only says "a stack of two bottleneck convolutional blocks"; the block used here
 is the ResNet bottleneck (1x1 reduce to C/4, 3x3, 1x1 expand, identity shortcut), because that is
 what "bottleneck block" means in the stereo backbones this head is attached to. The head after it
 follows SuperPoint's detector head: one 1x1 convolution to ``s*s`` logits per cell, rearranged to
@@ -14,10 +17,23 @@ from __future__ import annotations
 
 import math
 
+import torch
 from kornia.losses import binary_focal_loss_with_logits
 from torch import Tensor, nn
 
-__all__ = ["Bottleneck", "IntraDecoder", "check_resolution", "focal_loss", "intra_loss"]
+__all__ = [
+    "INTRA_TARGETS",
+    "FOCAL_NORMALIZATIONS",
+    "Bottleneck",
+    "IntraDecoder",
+    "check_resolution",
+    "focal_loss",
+    "intra_loss",
+    "keypoint_map",
+]
+
+INTRA_TARGETS = ("interest", "keypoints")
+FOCAL_NORMALIZATIONS = ("pixels", "positives")
 
 
 class Bottleneck(nn.Module):
@@ -84,8 +100,14 @@ class IntraDecoder(nn.Module):
         return self.shuffle(self.head(self.blocks(feats)))
 
 
-def focal_loss(logits: Tensor, target: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
-    """Binary focal loss on logits, averaged over every pixel (Lin et al. 2017).
+def focal_loss(
+    logits: Tensor,
+    target: Tensor,
+    alpha: float = 0.25,
+    gamma: float = 2.0,
+    normalize: str = "pixels",
+) -> Tensor:
+    """Binary focal loss on logits (Lin et al. 2017), averaged per image, then over the batch.
 
     ``FL = -alpha_t (1 - p_t)^gamma log(p_t)`` with ``alpha_t = alpha`` on positives (target 1)
     and ``1 - alpha`` on negatives. This is kornia's ``binary_focal_loss_with_logits`` convention
@@ -98,18 +120,54 @@ def focal_loss(logits: Tensor, target: Tensor, alpha: float = 0.25, gamma: float
         target: ``[B, 1, H, W]`` in ``[0, 1]`` (the teacher's interest map).
         alpha: weight of the positive term.
         gamma: focusing exponent.
+        normalize: ``"pixels"``: the sum over an image divided by its ``H*W`` (the paper's
+            plain focal loss; with every image the same size this is the mean over ``B*H*W``);
+            ``"positives"``: divided by the image's number of positives (at least 1), as
+            RetinaNet normalises by the anchors assigned to objects, which makes the loss's scale
+            independent of how sparse the map is.
 
     Returns:
-        Scalar mean over ``B*H*W``.
+        Scalar: the mean over the batch of each image's normalised sum.
     """
     if logits.shape != target.shape:
         raise ValueError(
             f"interest logits and map must have the same shape, got {tuple(logits.shape)} "
             f"and {tuple(target.shape)}"
         )
-    return binary_focal_loss_with_logits(
-        logits, target.to(logits.dtype), alpha=alpha, gamma=gamma, reduction="mean"
+    if normalize not in FOCAL_NORMALIZATIONS:
+        raise ValueError(
+            f"focal normalize must be one of {FOCAL_NORMALIZATIONS}, got {normalize!r}"
+        )
+    target = target.to(logits.dtype)
+    per_pixel = binary_focal_loss_with_logits(
+        logits, target, alpha=alpha, gamma=gamma, reduction="none"
     )
+    per_image = per_pixel.flatten(1).sum(1)
+    if normalize == "pixels":
+        count = torch.full_like(per_image, float(per_pixel[0].numel()))
+    else:
+        count = target.flatten(1).sum(1).clamp(min=1.0)
+    return (per_image / count).mean()
+
+
+def keypoint_map(keypoints: Tensor, mask: Tensor, height: int, width: int) -> Tensor:
+    """The post-NMS target: 1 at the rounded pixel of every valid keypoint, 0 elsewhere.
+
+    Args:
+        keypoints: ``[B,K,2]`` (x, y) input pixels.
+        mask: ``[B,K]`` bool, False on padding.
+        height, width: the input size.
+
+    Returns:
+        ``[B,1,height,width]`` float.
+    """
+    b = keypoints.shape[0]
+    xy = keypoints.round().long()
+    col, row = xy[..., 0].clamp(0, width - 1), xy[..., 1].clamp(0, height - 1)
+    flat = torch.zeros(b, height * width, device=keypoints.device)
+    index = (row * width + col).masked_fill(~mask, 0)
+    flat.scatter_add_(1, index, mask.float())
+    return (flat > 0).float().view(b, 1, height, width)
 
 
 def intra_loss(
@@ -119,19 +177,20 @@ def intra_loss(
     interest_r: Tensor,
     alpha: float = 0.25,
     gamma: float = 2.0,
+    normalize: str = "pixels",
 ) -> Tensor:
     """``L_intra = 0.5 FL(M'_l, M_l) + 0.5 FL(M'_r, M_r)`` (paper eq. 1).
 
     Args:
         logits_l, logits_r: predicted interest logits ``M'`` ``[B, 1, H, W]``.
         interest_l, interest_r: the teacher's interest maps ``M`` ``[B, 1, H, W]``.
-        alpha, gamma: focal-loss parameters (see :func:`focal_loss`).
+        alpha, gamma, normalize: focal-loss parameters (see :func:`focal_loss`).
 
     Returns:
         Scalar loss.
     """
-    left = focal_loss(logits_l, interest_l, alpha, gamma)
-    right = focal_loss(logits_r, interest_r, alpha, gamma)
+    left = focal_loss(logits_l, interest_l, alpha, gamma, normalize)
+    right = focal_loss(logits_r, interest_r, alpha, gamma, normalize)
     return 0.5 * left + 0.5 * right
 
 

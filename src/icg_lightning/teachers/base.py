@@ -25,11 +25,17 @@ class LocalFeatures(NamedTuple):
         keypoints: ``[N,2]`` (x, y), pixel centres at integers.
         scores: ``[N]`` detection scores.
         descriptors: ``[N,D]``.
+        interest: ``[h,w]`` bool, the detector's interest map *before* NMS (paper 3.1: the
+            keypoints are "filtered from M by non maximum suppression"): every pixel whose score
+            passes the detection threshold, inside the border the detector uses, independent of
+            ``K``. ``None`` for a detector that has no dense score map; the interest map is then
+            drawn from the kept keypoints alone.
     """
 
     keypoints: Tensor
     scores: Tensor
     descriptors: Tensor
+    interest: Tensor | None = None
 
 
 def teacher_size(height: int, width: int, resize: float | int | None) -> tuple[int, int]:
@@ -58,8 +64,15 @@ class Teacher(nn.Module):
 
     Every image is padded to ``K = max_keypoints`` keypoints (not to the batch maximum) so the
     shapes are static. Kept keypoints are sorted by decreasing score, the valid ones first. Two
-    keypoints that round to the same input pixel keep only the stronger one (before matching),
-    so the interest map has exactly one 1 per valid keypoint.
+    keypoints that round to the same input pixel keep only the stronger one (before matching).
+
+    The interest map ``M`` is the detector's map before NMS (``LocalFeatures.interest``),
+    brought to input pixels by nearest-pixel-centre resampling, united with the pixels of the
+    kept keypoints. The union is there because a keypoint can sit on a pixel below the
+    threshold: ALIKED refines its maxima to sub-pixel positions (up to its NMS radius away) and
+    keeps the maxima above the mean score on an image that has none above the threshold; the
+    keypoints are filtered from M, so M contains them. On the Motorcycle pair 99.9 % of ALIKED's
+    keypoint pixels are in the thresholded map already (``tests/test_teachers.py``).
 
     Args:
         max_keypoints: ``K``, the most keypoints kept per image.
@@ -137,7 +150,8 @@ class Teacher(nn.Module):
         Returns:
             ``keypoints_l/r`` ``[B,K,2]`` (x, y) input pixels (0 on padding), ``kp_mask_l/r``
             ``[B,K]`` bool, ``scores_l/r`` ``[B,K]`` (0 on padding), ``interest_l/r``
-            ``[B,1,H,W]`` (1 at the rounded kept keypoints), ``assignment`` ``[B,K+1,K+1]``:
+            ``[B,1,H,W]`` (the pre-NMS interest map, see the class docstring; 1 at every rounded
+            kept keypoint), ``assignment`` ``[B,K+1,K+1]``:
             the matcher's probabilities, dustbin last row/column, 0 on padded rows/columns and
             in the dustbin-dustbin corner (it belongs to no keypoint).
         """
@@ -176,7 +190,7 @@ class Teacher(nn.Module):
         position = torch.arange(len(pixel), device=pixel.device)
         first = torch.full_like(unique, len(pixel)).scatter_reduce(0, inverse, position, "amin")
         keep = first.sort().values[: self.max_keypoints]
-        return LocalFeatures(kpts[keep], scores[keep], desc[keep])
+        return LocalFeatures(kpts[keep], scores[keep], desc[keep], feats.interest)
 
     @staticmethod
     def to_input(kpts: Tensor, scale: Tensor) -> Tensor:
@@ -205,6 +219,8 @@ class Teacher(nn.Module):
             kpts[i, :n, 1].clamp_(0, height - 1)
             mask[i, :n] = True
             scores[i, :n] = f.scores.float()
+            if f.interest is not None:
+                interest[i, 0] = self.interest_to_input(f.interest, height, width)
             col, row = self.input_pixels(f.keypoints.float(), scale, height, width).unbind(-1)
             interest[i, 0, row, col] = 1.0
         return {
@@ -213,6 +229,19 @@ class Teacher(nn.Module):
             f"scores_{side}": scores,
             f"interest_{side}": interest,
         }
+
+    @staticmethod
+    def interest_to_input(interest: Tensor, height: int, width: int) -> Tensor:
+        """A teacher-resolution ``[h,w]`` map -> ``[height,width]`` float 0/1 in input pixels.
+
+        Nearest pixel centre (``nearest-exact``), the mapping ``to_input`` uses for keypoints.
+        """
+        if tuple(interest.shape) == (height, width):
+            return interest.float()
+        resized = F.interpolate(
+            interest[None, None].float(), size=(height, width), mode="nearest-exact"
+        )
+        return resized[0, 0]
 
     def pad_assignment(
         self, feats0: LocalFeatures, feats1: LocalFeatures, size: tuple[int, int]

@@ -21,7 +21,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
+import torch.nn.functional as F
 from kornia.feature import ALIKED, DISK, LightGlue
+from kornia.feature.disk.detector import heatmap_to_keypoints
 from torch import Tensor
 
 from .base import LocalFeatures, Teacher
@@ -105,6 +108,8 @@ class AlikedLightGlue(LightGlueTeacher):
         matcher_weights: str | None = None,
     ) -> None:
         super().__init__(max_keypoints, input_mode, resize)
+        self.detection_threshold = detection_threshold
+        self.nms_radius = nms_radius
         self.detector = ALIKED(
             model_name="aliked-n16",
             max_num_keypoints=max_keypoints,
@@ -118,10 +123,36 @@ class AlikedLightGlue(LightGlueTeacher):
         )
         self.freeze()
 
+        # kornia's ALIKED does not return its score map: a hook on its keypoint detector (DKD)
+        # records the map DKD receives, which is what NMS runs on.
+        self._score_maps: list[Tensor] = []
+        self.detector.dkd.register_forward_hook(self._record_score_map)
+
+    def _record_score_map(self, module, inputs, output) -> None:
+        self._score_maps.append(inputs[0].detach())
+
+    def interest_maps(self, score_map: Tensor) -> Tensor:
+        """ALIKED's pre-NMS interest maps ``[N,h,w]`` bool from its score map ``[N,1,h,w]``.
+
+        A pixel is interesting when its score exceeds ``detection_threshold``, away from the
+        ``nms_radius`` border where DKD never detects. An image with no such pixel (a blank
+        wall) has an empty map here; DKD's fallback keypoints there (maxima above the image's
+        mean score) still enter the final map through the keypoint pixels (``Teacher.pack``),
+        instead of the half of a flat image that lies above its mean.
+        """
+        scores = score_map[:, 0]
+        inner = torch.zeros_like(scores, dtype=torch.bool)
+        r = self.nms_radius
+        inner[:, r : scores.shape[1] - r, r : scores.shape[2] - r] = True
+        return (scores > self.detection_threshold) & inner
+
     def detect(self, images: Tensor) -> list[LocalFeatures]:
+        self._score_maps.clear()
+        feats = self.detector(images)
+        interest = self.interest_maps(self._score_maps.pop())
         return [
-            LocalFeatures(f.keypoints, f.keypoint_scores, f.descriptors)
-            for f in self.detector(images)
+            LocalFeatures(f.keypoints, f.keypoint_scores, f.descriptors, m)
+            for f, m in zip(feats, interest)
         ]
 
 
@@ -160,14 +191,27 @@ class DiskLightGlue(LightGlueTeacher):
         self.freeze()
 
     def detect(self, images: Tensor) -> list[LocalFeatures]:
-        feats = self.detector(
-            images,
+        """kornia's ``DISK.forward``, step by step, to keep the heatmap for the interest map.
+
+        The interest map is the heatmap above ``detection_threshold`` (DISK's heatmap is a
+        logit), what ``heatmap_to_keypoints`` runs its NMS on.
+        """
+        h, w = images.shape[-2:]
+        padded = F.pad(images, (0, -w % 16, 0, -h % 16), value=0.0)
+        heatmaps, descriptors = self.detector.heatmap_and_dense_descriptors(padded)
+        heatmaps, descriptors = heatmaps[..., :h, :w], descriptors[..., :h, :w]
+        keypoints = heatmap_to_keypoints(
+            heatmaps,
             n=self.max_keypoints,
             window_size=2 * self.nms_radius + 1,
             score_threshold=self.detection_threshold,
-            pad_if_not_divisible=True,
         )
-        return [LocalFeatures(f.keypoints, f.detection_scores, f.descriptors) for f in feats]
+        out = []
+        for kp, desc, heat in zip(keypoints, descriptors, heatmaps):
+            f = kp.merge_with_descriptors(desc)
+            interest = heat[0] > self.detection_threshold
+            out.append(LocalFeatures(f.keypoints, f.detection_scores, f.descriptors, interest))
+        return out
 
 
 class SuperPointLightGlue(LightGlueTeacher):

@@ -123,22 +123,25 @@ class SuperPoint(nn.Module):
     def forward(self, images: Tensor) -> list[LocalFeatures]:
         """Detect and describe; ``images`` ``[B,1,H,W]`` -> one ``LocalFeatures`` per image."""
         height, width = images.shape[-2:]
-        scores, desc = self.dense(images)
-        scores = superpoint_nms(scores, self.nms_radius)
+        dense_scores, desc = self.dense(images)
+        scores = superpoint_nms(dense_scores, self.nms_radius)
+        inner = torch.ones_like(scores, dtype=torch.bool)
         border = self.remove_borders
         if border > 0:
             inner = torch.zeros_like(scores, dtype=torch.bool)
             inner[:, border : height - border, border : width - border] = True
             scores = scores * inner
+        # The interest map before NMS: the heatmap above the threshold, inside the border.
+        interest = (dense_scores > self.detection_threshold) & inner
         out = []
-        for score_map, desc_map in zip(scores, desc):
+        for score_map, desc_map, mask in zip(scores, desc, interest):
             rows, cols = torch.nonzero(score_map > self.detection_threshold, as_tuple=True)
             values = score_map[rows, cols]
             if 0 <= self.max_keypoints < len(values):
                 values, top = values.topk(self.max_keypoints)
                 rows, cols = rows[top], cols[top]
             kpts = torch.stack([cols, rows], -1).to(images.dtype)
-            out.append(LocalFeatures(kpts, values, self.sample(desc_map, kpts)))
+            out.append(LocalFeatures(kpts, values, self.sample(desc_map, kpts), mask))
         return out
 
     @staticmethod

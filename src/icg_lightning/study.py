@@ -1,0 +1,369 @@
+"""The paired ICG study: does ICG beat the baseline, seed by seed?
+
+    python -m icg_lightning.study                 # run every (arm, seed) still missing, aggregate
+    python -m icg_lightning.study run=false       # aggregate only
+
+The arms, seeds and shared overrides are ``conf/study.yaml``. Each (arm, seed) is one training
+run, launched as its own ``python -m icg_lightning.train`` process (a killed run takes nothing
+else down, and each run's config and logs are the ordinary ones). Pairing comes from
+:func:`icg_lightning.train.build`: for one seed every arm starts from the same network weights
+and sees the same batches, so the difference between two arms of one seed is the effect of their
+losses plus the noise of training, and the seed-to-seed spread of the *differences* (not of the
+raw EPEs) decides what the study can resolve.
+
+A finished run leaves ``<results_dir>/<arm>_seed<S>.json``: the arm, seed, the exact command,
+the git revision it ran at, its wall time, every test metric and a summary of its training
+curves. A run whose JSON exists is skipped. After the runs, :func:`aggregate` writes
+``summary.md`` and ``summary.csv``: per arm and benchmark the mean and standard deviation of each
+metric, and against the baseline the mean paired difference, its 95 % confidence interval
+(Student's t over the seeds both arms have) and the number of seeds on which the arm is better.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+from scipy import stats
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "METRICS",
+    "PlannedRun",
+    "aggregate",
+    "git_revision",
+    "markdown_summary",
+    "paired_difference",
+    "pending",
+    "plan",
+    "summarise_training",
+    "write_summary",
+]
+
+# (key in results.json, column title); lower is better for every one of them.
+METRICS = (
+    ("test/epe", "EPE"),
+    ("test/bad1", "bad-1 %"),
+    ("test/bad2", "bad-2 %"),
+    ("test/bad3", "bad-3 %"),
+    ("test_noc/epe", "noc EPE"),
+    ("test_occ/epe", "occ EPE"),
+)
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """One (arm, seed) of the study and where its files go."""
+
+    arm: str
+    seed: int
+    overrides: tuple[str, ...]
+    result_path: Path
+    run_dir: Path
+
+
+def plan(cfg: DictConfig) -> list[PlannedRun]:
+    """Every (arm, seed) the config asks for, seed-major: all arms of seed 0 first.
+
+    Seed-major order means that a study cut short still holds complete pairs.
+    """
+    arms = {name: arm for name, arm in cfg.arms.items() if not cfg.only or name in cfg.only}
+    unknown = set(cfg.only or []) - set(cfg.arms)
+    if unknown:
+        raise ValueError(f"unknown arms {sorted(unknown)}; the study has {list(cfg.arms)}")
+    seeds_of = {
+        name: list(cfg.seeds if cfg.seeds is not None else arm.seeds) for name, arm in arms.items()
+    }
+    runs = []
+    for seed in sorted({s for seeds in seeds_of.values() for s in seeds}):
+        for name, arm in arms.items():
+            if seed in seeds_of[name]:
+                overrides = (*cfg.common, *arm.overrides, f"seed={seed}")
+                runs.append(
+                    PlannedRun(
+                        name,
+                        int(seed),
+                        tuple(str(o) for o in overrides),
+                        Path(cfg.results_dir) / f"{name}_seed{seed}.json",
+                        Path(cfg.runs_dir) / name / f"seed{seed}",
+                    )
+                )
+    return runs
+
+
+def pending(cfg: DictConfig) -> list[PlannedRun]:
+    """The planned runs whose JSON does not exist yet (a finished run is never redone)."""
+    return [r for r in plan(cfg) if not r.result_path.is_file()]
+
+
+def git_revision(repo: str | Path = ".") -> dict[str, Any]:
+    """``{"commit": sha or None, "dirty": bool}`` of the source tree the run used.
+
+    ``dirty`` counts changes to tracked files only: the study's own result files are untracked
+    while it runs.
+    """
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=repo,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": commit, "dirty": bool(status)}
+
+
+def summarise_training(metrics_csv: str | Path, last: int = 100) -> dict[str, float]:
+    """Training curves of a run's CSV log, reduced to numbers.
+
+    Returns, for every ``train/loss_*`` and ``train/epe`` column, its mean over the first and
+    over the last ``last`` logged steps (``<name>/first``, ``<name>/last``), and for every
+    ``train/grad_ratio_*`` column its mean over the run (``<name>/mean``).
+    """
+    path = Path(metrics_csv)
+    if not path.is_file():
+        return {}
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    out: dict[str, float] = {}
+    columns = rows[0].keys() if rows else []
+    for column in columns:
+        if not column.startswith("train/") or column.endswith("_epoch"):
+            continue
+        series = [
+            (int(r["step"]), float(r[column])) for r in rows if r.get(column) not in (None, "")
+        ]
+        if not series:
+            continue
+        steps = np.array([s for s, _ in series])
+        values = np.array([v for _, v in series])
+        name = column.removesuffix("_step")
+        if "grad_ratio" in name:
+            out[f"{name}/mean"] = float(values.mean())
+        elif "loss" in name or name == "train/epe":
+            out[f"{name}/first"] = float(values[steps < steps.min() + last].mean())
+            out[f"{name}/last"] = float(values[steps > steps.max() - last].mean())
+    return out
+
+
+def run_one(run: PlannedRun, cfg: DictConfig) -> Path | None:
+    """Train one (arm, seed) and write its JSON; ``None`` when the run failed."""
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    command = [sys.executable, "-m", "icg_lightning.train", *run.overrides]
+    command.append(f"hydra.run.dir={run.run_dir}")
+    if cfg.nice:
+        command = ["nice", "-n", str(cfg.nice), *command]
+    env = dict(os.environ, OMP_NUM_THREADS=str(cfg.threads), PYTHONUNBUFFERED="1")
+    log.info("study: %s seed %d -> %s", run.arm, run.seed, run.run_dir)
+    revision = git_revision(cfg.paths.work_dir)
+    start = time.time()
+    with (run.run_dir / "study_train.log").open("w") as out:
+        code = subprocess.run(
+            command, cwd=cfg.paths.work_dir, stdout=out, stderr=subprocess.STDOUT, env=env
+        ).returncode
+    wall = time.time() - start
+    results_path = run.run_dir / "results.json"
+    if code != 0 or not results_path.is_file():
+        log.error("study: %s seed %d failed (exit %d), see %s", run.arm, run.seed, code, out.name)
+        return None
+    record = {
+        "arm": run.arm,
+        "seed": run.seed,
+        "overrides": list(run.overrides),
+        "command": " ".join(command),
+        "git": revision,
+        "wall_s": round(wall, 1),
+        "threads": int(cfg.threads),
+        "results": json.loads(results_path.read_text()),
+        "training": summarise_training(run.run_dir / "csv" / "metrics.csv"),
+    }
+    run.result_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = run.result_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, run.result_path)  # the JSON appears whole or not at all
+    log.info("study: %s seed %d done in %.0f s", run.arm, run.seed, wall)
+    return run.result_path
+
+
+# ---------------------------------------------------------------------------------- aggregate
+def paired_difference(arm: Sequence[float], baseline: Sequence[float]) -> dict[str, float]:
+    """Mean of ``arm - baseline`` over paired seeds, its 95 % t-interval, and the wins.
+
+    Args:
+        arm, baseline: one value per seed, in the same seed order.
+
+    Returns:
+        ``{"n", "mean", "ci_low", "ci_high", "wins"}``; ``wins`` counts the seeds on which the
+        arm is lower (better); the interval is NaN with fewer than two seeds.
+    """
+    d = np.asarray(arm, dtype=float) - np.asarray(baseline, dtype=float)
+    n = len(d)
+    mean = float(d.mean()) if n else math.nan
+    # Student's t half-width; undefined for a single seed.
+    half = math.nan if n < 2 else float(stats.t.ppf(0.975, n - 1) * d.std(ddof=1) / math.sqrt(n))
+    return {
+        "n": n,
+        "mean": mean,
+        "ci_low": mean - half,
+        "ci_high": mean + half,
+        "wins": int((d < 0).sum()),
+    }
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    v = np.asarray(values, dtype=float)
+    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else math.nan
+
+
+def aggregate(records: Iterable[dict[str, Any]], baseline: str = "none") -> list[dict[str, Any]]:
+    """One row per (benchmark, arm, metric) from the runs' JSON records.
+
+    Each row: ``benchmark, arm, metric, n, mean, std`` and, for arms other than the baseline,
+    ``diff_n, diff_mean, ci_low, ci_high, wins`` over the seeds both arms have.
+    """
+    values: dict[tuple[str, str, str], dict[int, float]] = {}
+    for r in records:
+        for bench, metrics in r["results"].items():
+            for key, _ in METRICS:
+                if key in metrics and math.isfinite(metrics[key]):
+                    values.setdefault((bench, r["arm"], key), {})[int(r["seed"])] = metrics[key]
+    rows = []
+    arms_in_order = list(dict.fromkeys([baseline] + [a for _, a, _ in values]))
+    benches = list(dict.fromkeys(b for b, _, _ in values))
+    for bench in benches:
+        for arm in arms_in_order:
+            for key, _ in METRICS:
+                per_seed = values.get((bench, arm, key))
+                if not per_seed:
+                    continue
+                mean, std = _mean_std(list(per_seed.values()))
+                row = {
+                    "benchmark": bench,
+                    "arm": arm,
+                    "metric": key,
+                    "n": len(per_seed),
+                    "mean": mean,
+                    "std": std,
+                }
+                base = values.get((bench, baseline, key), {})
+                common = sorted(set(per_seed) & set(base))
+                if arm != baseline and common:
+                    diff = paired_difference(
+                        [per_seed[s] for s in common], [base[s] for s in common]
+                    )
+                    row.update(
+                        {f"diff_{k}" if k in ("n", "mean") else k: v for k, v in diff.items()}
+                    )
+                rows.append(row)
+    return rows
+
+
+def _fmt(x: float, digits: int = 2) -> str:
+    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def markdown_summary(rows: list[dict[str, Any]], baseline: str = "none") -> str:
+    """The study table: per benchmark, one line per arm, metrics as mean ± std, paired ΔEPE."""
+    lines = []
+    titles = dict(METRICS)
+    for bench in dict.fromkeys(r["benchmark"] for r in rows):
+        by_arm: dict[str, dict[str, dict]] = {}
+        for r in rows:
+            if r["benchmark"] == bench:
+                by_arm.setdefault(r["arm"], {})[r["metric"]] = r
+        keys = [k for k, _ in METRICS if any(k in m for m in by_arm.values())]
+        header = [
+            "arm",
+            "seeds",
+            *(titles[k] for k in keys),
+            f"ΔEPE vs {baseline} [95 % CI]",
+            "wins",
+        ]
+        lines += [f"**{bench}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for arm, metrics in by_arm.items():
+            n = max(m["n"] for m in metrics.values())
+            cells = [
+                f"{_fmt(metrics[k]['mean'])} ± {_fmt(metrics[k]['std'])}" if k in metrics else ""
+                for k in keys
+            ]
+            epe = metrics.get("test/epe", {})
+            if "diff_mean" in epe:
+                delta = (
+                    f"{epe['diff_mean']:+.3f} [{_fmt(epe['ci_low'], 3)}, {_fmt(epe['ci_high'], 3)}]"
+                )
+                wins = f"{epe['wins']}/{epe['diff_n']}"
+            else:
+                delta, wins = "–", "–"
+            lines.append("| " + " | ".join([arm, str(n), *cells, delta, wins]) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_summary(results_dir: str | Path, baseline: str = "none") -> tuple[Path, Path] | None:
+    """Aggregate every ``*_seed*.json`` of ``results_dir`` into ``summary.md`` / ``summary.csv``."""
+    results_dir = Path(results_dir)
+    records = [json.loads(p.read_text()) for p in sorted(results_dir.glob("*_seed*.json"))]
+    if not records:
+        log.warning("study: no results in %s yet", results_dir)
+        return None
+    rows = aggregate(records, baseline)
+    md, table = results_dir / "summary.md", results_dir / "summary.csv"
+    md.write_text(markdown_summary(rows, baseline))
+    fields = [
+        "benchmark",
+        "arm",
+        "metric",
+        "n",
+        "mean",
+        "std",
+        "diff_n",
+        "diff_mean",
+        "ci_low",
+        "ci_high",
+        "wins",
+    ]
+    with table.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    log.info("study summary (%d runs):\n%s", len(records), md.read_text())
+    return md, table
+
+
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="study")
+def main(cfg: DictConfig) -> None:
+    OmegaConf.resolve(cfg)
+    if cfg.baseline not in cfg.arms:
+        raise ValueError(f"baseline {cfg.baseline!r} is not an arm of the study: {list(cfg.arms)}")
+    runs, todo = plan(cfg), pending(cfg)
+    log.info(
+        "study: %d runs planned, %d done, %d to run", len(runs), len(runs) - len(todo), len(todo)
+    )
+    if cfg.run and todo:
+        with ThreadPoolExecutor(max_workers=max(1, int(cfg.jobs))) as pool:
+            list(pool.map(lambda r: run_one(r, cfg), todo))
+    write_summary(cfg.results_dir, cfg.baseline)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,263 @@
+"""The paired study: pairing of arms, the gradient-ratio diagnostics, aggregation, pinned losses."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf, open_dict
+from skimage import data as skdata
+
+from conftest import TINY_SYNTHETIC, compose_config
+from icg_lightning.study import (
+    aggregate,
+    markdown_summary,
+    paired_difference,
+    pending,
+    plan,
+    summarise_training,
+    write_summary,
+)
+from icg_lightning.train import build
+from icg_lightning.utils import CONF_DIR
+
+STUDY = OmegaConf.load(CONF_DIR / "study.yaml")
+
+
+def _arm_config(tmp_path, data_dir, arm_overrides, seed, workers=2):
+    overrides = [*TINY_SYNTHETIC, f"data.num_workers={workers}", *arm_overrides, f"seed={seed}"]
+    return compose_config("train", overrides, tmp_path, data_dir)
+
+
+def _first_batch(datamodule):
+    datamodule.prepare_data()
+    datamodule.setup("fit")
+    return next(iter(datamodule.train_dataloader()))
+
+
+# ---------------------------------------------------------------------------------- pairing
+def test_arms_of_one_seed_share_initial_weights_and_batches(tmp_path, data_dir):
+    built = {}
+    for arm in ("none", "full"):
+        cfg = _arm_config(tmp_path, data_dir, STUDY.arms[arm].overrides, seed=7)
+        built[arm] = build(cfg)
+    (dm_none, mod_none), (dm_full, mod_full) = built["none"], built["full"]
+    assert mod_none.icg is None and mod_none.teacher is None
+    assert mod_full.icg is not None and mod_full.teacher is not None  # drew more random numbers
+    state_none, state_full = mod_none.net.state_dict(), mod_full.net.state_dict()
+    assert state_none.keys() == state_full.keys()
+    assert all(torch.equal(state_none[k], state_full[k]) for k in state_none)
+    batch_none, batch_full = _first_batch(dm_none), _first_batch(dm_full)
+    assert batch_none["meta"]["id"] == batch_full["meta"]["id"]
+    assert torch.equal(batch_none["meta"]["crop"], batch_full["meta"]["crop"])
+    for key in ("left", "right", "disp", "valid"):
+        assert torch.equal(batch_none[key], batch_full[key]), key
+    # The control: another seed gives other weights and another stream.
+    dm_other, mod_other = build(_arm_config(tmp_path, data_dir, ["icg=none"], seed=8))
+    first = next(iter(state_none))
+    assert not torch.equal(mod_other.net.state_dict()[first], state_none[first])
+    batch_other = _first_batch(dm_other)
+    assert batch_other["meta"]["id"] != batch_none["meta"]["id"] or not torch.equal(
+        batch_other["meta"]["crop"], batch_none["meta"]["crop"]
+    )
+
+
+def test_training_stream_ignores_the_global_generator(tmp_path, data_dir):
+    cfg = _arm_config(tmp_path, data_dir, ["icg=none"], seed=3, workers=0)
+    dm, _ = build(cfg)
+    first = _first_batch(dm)
+    torch.rand(1000)  # what a model with more heads would consume
+    dm2, _ = build(cfg)
+    torch.rand(17)
+    again = _first_batch(dm2)
+    assert torch.equal(first["left"], again["left"]) and first["meta"]["id"] == again["meta"]["id"]
+
+
+# ---------------------------------------------------------------------------------- diagnostics
+@pytest.fixture(scope="module")
+def motorcycle_batch():
+    """Two 128x256 crops of the real Motorcycle pair with its ground truth (no augmentation)."""
+    left, right, disp = skdata.stereo_motorcycle()
+
+    def planes(image):
+        return torch.from_numpy(image).permute(2, 0, 1).float() / 255
+
+    disp = torch.from_numpy(disp.astype("float32"))[None]
+    crops = [(100, 300), (250, 420)]
+    batch = {
+        "left": torch.stack([planes(left)[:, t : t + 128, x : x + 256] for t, x in crops]),
+        "right": torch.stack([planes(right)[:, t : t + 128, x : x + 256] for t, x in crops]),
+        "disp": torch.stack([disp[:, t : t + 128, x : x + 256] for t, x in crops]),
+    }
+    batch["disp"] = torch.nan_to_num(batch["disp"], nan=0.0, posinf=0.0)
+    batch["valid"] = (batch["disp"] > 0) & (batch["disp"] < 192)
+    return batch
+
+
+def test_logged_gradient_ratio_equals_separate_backward(tmp_path, data_dir, motorcycle_batch):
+    cfg = _arm_config(tmp_path, data_dir, ["icg=full", "teacher.max_keypoints=64"], seed=0)
+    _, module = build(cfg)
+    module.train()
+    logged = {}
+    module.log = lambda name, value, **kwargs: logged.__setitem__(name, value)
+    module.grad_ratio_every_n_steps = 1
+    module.training_step(motorcycle_batch, 0)
+    names = {f"train/grad_ratio_{k}" for k in ("intra", "cross_soft", "cross_hard")}
+    assert names <= set(logged)
+
+    # The same quantity by another route: one full backward per weighted term, with the
+    # gradients read off the features' .grad (BatchNorm in training mode uses batch statistics,
+    # so a second forward gives the same graph values).
+    losses, _, out = module.compute_losses(motorcycle_batch)
+    features = (out["unary_l"], out["unary_r"])
+    norms = {}
+    for name in ("disp", "intra", "cross_soft", "cross_hard"):
+        for f in features:
+            f.retain_grad()
+            f.grad = None
+        weight = 1.0 if name == "disp" else module.icg.weights[name]
+        (weight * losses[name]).backward(retain_graph=True)
+        norms[name] = math.sqrt(sum(float(f.grad.pow(2).sum()) for f in features))
+    for name in ("intra", "cross_soft", "cross_hard"):
+        expected = norms[name] / norms["disp"]
+        assert float(logged[f"train/grad_ratio_{name}"]) == pytest.approx(expected, rel=1e-4)
+        assert expected > 0
+
+
+def test_gradient_ratios_only_every_n_steps(tmp_path, data_dir, motorcycle_batch):
+    cfg = _arm_config(tmp_path, data_dir, ["icg=intra", "teacher.max_keypoints=32"], seed=0)
+    _, module = build(cfg)
+    logged = {}
+    module.log = lambda name, value, **kwargs: logged.__setitem__(name, value)
+    module.grad_ratio_every_n_steps = 0
+    module.training_step(motorcycle_batch, 0)
+    assert not any("grad_ratio" in k for k in logged)
+    assert "train/interest_fraction" in logged
+    with pytest.raises(ValueError, match="grad_ratio_every_n_steps"):
+        type(module)(net=module.net, grad_ratio_every_n_steps=-1)
+
+
+# ---------------------------------------------------------------------------------- aggregation
+def _record(arm, seed, epe, bad2, moto_epe):
+    return {
+        "arm": arm,
+        "seed": seed,
+        "results": {
+            "synthetic": {"test/epe": epe, "test/bad2": bad2, "test_noc/epe": epe - 1},
+            "motorcycle": {"test/epe": moto_epe},
+        },
+    }
+
+
+FIXTURE = [
+    _record("none", 0, 4.0, 30.0, 6.0),
+    _record("none", 1, 4.2, 31.0, 7.0),
+    _record("none", 2, 4.4, 29.0, 5.0),
+    _record("full", 0, 3.8, 28.0, 6.5),
+    _record("full", 1, 4.1, 30.0, 6.0),
+    _record("full", 2, 4.0, 30.5, 5.5),
+    _record("intra", 0, 4.5, 33.0, 6.0),  # one seed: no interval
+]
+
+
+def test_paired_difference_by_hand():
+    d = paired_difference([3.8, 4.1, 4.0], [4.0, 4.2, 4.4])
+    # differences -0.2, -0.1, -0.4: mean -0.2333, sd 0.15275, t(0.975, 2) = 4.3027
+    assert d["n"] == 3 and d["wins"] == 3
+    assert d["mean"] == pytest.approx(-0.23333, abs=1e-5)
+    half = 4.302653 * 0.152753 / math.sqrt(3)
+    assert d["ci_low"] == pytest.approx(-0.23333 - half, abs=1e-4)
+    assert d["ci_high"] == pytest.approx(-0.23333 + half, abs=1e-4)
+    single = paired_difference([1.0], [2.0])
+    assert single["mean"] == -1.0 and math.isnan(single["ci_low"]) and single["wins"] == 1
+
+
+def test_aggregate_fixture_table(tmp_path):
+    rows = aggregate(FIXTURE, baseline="none")
+    by = {(r["benchmark"], r["arm"], r["metric"]): r for r in rows}
+    base = by[("synthetic", "none", "test/epe")]
+    assert (
+        base["n"] == 3 and base["mean"] == pytest.approx(4.2) and base["std"] == pytest.approx(0.2)
+    )
+    assert "diff_mean" not in base
+    full = by[("synthetic", "full", "test/epe")]
+    assert full["diff_n"] == 3 and full["wins"] == 3
+    assert full["diff_mean"] == pytest.approx(-0.23333, abs=1e-5)
+    moto = by[("motorcycle", "full", "test/epe")]
+    assert moto["diff_mean"] == pytest.approx((0.5 - 1.0 + 0.5) / 3) and moto["wins"] == 1
+    intra = by[("synthetic", "intra", "test/epe")]
+    assert intra["diff_n"] == 1 and math.isnan(intra["std"]) and math.isnan(intra["ci_low"])
+    table = markdown_summary(rows, baseline="none")
+    assert (
+        "| full | 3 | 3.97 ± 0.15 | 29.50 ± 1.32 | 2.97 ± 0.15 | -0.233 [-0.613, 0.146] | 3/3 |"
+        in table
+    )
+    assert "| none | 3 | 4.20 ± 0.20 | 30.00 ± 1.00 | 3.20 ± 0.20 | – | – |" in table
+    assert "| intra | 1 | 4.50 ± – |" in table
+    for record in FIXTURE:
+        (tmp_path / f"{record['arm']}_seed{record['seed']}.json").write_text(json.dumps(record))
+    md, csv_path = write_summary(tmp_path, baseline="none")
+    assert md.read_text() == table
+    lines = csv_path.read_text().splitlines()
+    assert lines[0].startswith(
+        "benchmark,arm,metric,n,mean,std,diff_n,diff_mean,ci_low,ci_high,wins"
+    )
+    assert len(lines) == 1 + len(rows)
+
+
+def test_plan_is_seed_major_and_skips_finished(tmp_path):
+    cfg = OmegaConf.create(OmegaConf.to_container(STUDY, resolve=False))
+    with open_dict(cfg):
+        cfg.results_dir = str(tmp_path / "results")
+        cfg.runs_dir = str(tmp_path / "runs")
+        cfg.paths = {"data_dir": "data", "log_dir": "logs", "work_dir": "."}
+    runs = plan(cfg)
+    assert [(r.arm, r.seed) for r in runs[:5]] == [
+        ("none", 0), ("full", 0), ("balanced", 0), ("balanced_intra", 0), ("none", 1)
+    ]  # fmt: skip
+    assert len(runs) == 4 + 4 + 4 + 2
+    full0 = runs[1]
+    assert full0.overrides[-2:] == ("icg=full", "seed=0")
+    assert "trainer.max_steps=1200" in full0.overrides  # ${steps} resolved
+    assert full0.result_path == tmp_path / "results" / "full_seed0.json"
+    full0.result_path.parent.mkdir(parents=True)
+    full0.result_path.write_text("{}")
+    todo = pending(cfg)
+    assert len(todo) == len(runs) - 1 and ("full", 0) not in [(r.arm, r.seed) for r in todo]
+    with open_dict(cfg):
+        cfg.only = ["full"]
+        cfg.seeds = [5]
+    assert [(r.arm, r.seed) for r in plan(cfg)] == [("full", 5)]
+    with open_dict(cfg):
+        cfg.only = ["nonsense"]
+    with pytest.raises(ValueError, match="unknown arms"):
+        plan(cfg)
+
+
+def test_summarise_training_reads_the_csv_log(tmp_path):
+    path = tmp_path / "metrics.csv"
+    lines = ["epoch,step,train/loss_disp_step,train/grad_ratio_intra,train/epe_step"]
+    for step in range(0, 300, 25):
+        ratio = "0.5" if step % 50 == 0 else ""
+        lines.append(f"0,{step},{10 - step / 100},{ratio},{5 - step / 100}")
+    path.write_text("\n".join(lines) + "\n")
+    s = summarise_training(path, last=100)
+    # first 100 steps: 0, 25, 50, 75 -> 10 - 0.375; last: 200, 225, 250, 275 -> 10 - 2.375
+    assert s["train/loss_disp/first"] == pytest.approx(9.625)
+    assert s["train/loss_disp/last"] == pytest.approx(7.625)
+    assert s["train/grad_ratio_intra/mean"] == pytest.approx(0.5)
+    assert s["train/epe/last"] == pytest.approx(2.625)
+    assert summarise_training(tmp_path / "missing.csv") == {}
+
+
+def test_study_config_arms_are_config_options():
+    for arm in STUDY.arms.values():
+        for override in arm.overrides:
+            group, _, option = override.partition("=")
+            if "." not in group:
+                assert (CONF_DIR / group / f"{option}.yaml").is_file(), override
+    assert STUDY.baseline in STUDY.arms
+    assert Path(CONF_DIR / "icg" / "balanced.yaml").is_file()
