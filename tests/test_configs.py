@@ -61,12 +61,16 @@ def test_icg_options(tmp_path, name):
         "intra": {"intra"},
         "intra_soft": {"intra", "cross_soft"},
         "full": {"intra", "cross_soft", "cross_hard"},
+        "balanced": {"intra", "cross_soft", "cross_hard"},
     }[name]
     if expected is None:
         assert cfg.icg is None
         return
     icg = hydra.utils.instantiate(cfg.icg)(feature_channels=32, feature_stride=4)
     assert set(icg.weights) == expected and icg.needs_teacher
+    assert icg.intra_target == "interest" and icg.focal_normalize == "pixels"
+    if name == "balanced":  # conf/icg/balanced.yaml: fixed once from the gradient diagnostics
+        assert icg.weights == {"intra": 660.0, "cross_soft": 0.5, "cross_hard": 0.5}
     if name == "full":
         assert icg.weights == {"intra": 100.0, "cross_soft": 0.5, "cross_hard": 0.5}
 

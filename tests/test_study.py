@@ -79,6 +79,10 @@ def test_training_stream_ignores_the_global_generator(tmp_path, data_dir):
 # ---------------------------------------------------------------------------------- diagnostics
 @pytest.fixture(scope="module")
 def motorcycle_batch():
+    return make_motorcycle_batch()
+
+
+def make_motorcycle_batch():
     """Two 128x256 crops of the real Motorcycle pair with its ground truth (no augmentation)."""
     left, right, disp = skdata.stereo_motorcycle()
 
@@ -261,3 +265,54 @@ def test_study_config_arms_are_config_options():
                 assert (CONF_DIR / group / f"{option}.yaml").is_file(), override
     assert STUDY.baseline in STUDY.arms
     assert Path(CONF_DIR / "icg" / "balanced.yaml").is_file()
+
+
+# ---------------------------------------------------------------------------------- pinned losses
+# Each arm's losses on one fixed batch (two crops of the real Motorcycle pair), with the study's
+# exact configuration (conf/study.yaml: common + the arm's overrides, seed 0). A change to the
+# code that keeps these numbers keeps the study's runs comparable with the ones already in
+# experiments/results/study/; a change that moves them invalidates those runs (rerun the study,
+# then update the numbers here). Recorded with torch 2.13.0 on the CPU.
+PINNED_LOSSES = {
+    "none": {"disp": 46.4054, "total": 46.4054},
+    "full": {
+        "disp": 46.4054,
+        "intra": 0.0181312,
+        "cross_soft": 5.01239,
+        "cross_hard": 5.72658,
+        "total": 53.588,
+    },
+    "balanced": {
+        "disp": 46.4054,
+        "intra": 0.0181312,
+        "cross_soft": 5.01239,
+        "cross_hard": 5.72658,
+        "total": 63.7415,
+    },
+    "balanced_intra": {"disp": 46.4054, "intra": 0.0181312, "total": 58.372},
+}
+
+
+def study_arm_losses(arm: str, tmp_path, data_dir, batch) -> dict[str, float]:
+    """The unweighted loss terms and the weighted total of ``arm`` at seed 0 on ``batch``."""
+    cfg_study = OmegaConf.create(OmegaConf.to_container(STUDY, resolve=False))
+    with open_dict(cfg_study):
+        cfg_study.paths = {"data_dir": str(data_dir), "log_dir": str(tmp_path), "work_dir": "."}
+    common = list(OmegaConf.to_container(cfg_study.common, resolve=True))
+    # The study's data set is not needed for one fixed batch: keep the tiny one.
+    common = [o for o in common if not o.startswith("data.")]
+    overrides = [*TINY_SYNTHETIC, *common, *STUDY.arms[arm].overrides, "seed=0"]
+    _, module = build(compose_config("train", overrides, tmp_path, data_dir))
+    module.train()
+    torch.manual_seed(0)
+    losses, _, _ = module.compute_losses(batch)
+    return {name: float(value) for name, value in losses.items()}
+
+
+@pytest.mark.parametrize("arm", list(STUDY.arms))
+def test_pinned_losses_of_every_study_arm(arm, tmp_path, data_dir, motorcycle_batch):
+    torch.set_num_threads(2)
+    got = study_arm_losses(arm, tmp_path, data_dir, motorcycle_batch)
+    assert got.keys() == PINNED_LOSSES[arm].keys()
+    for name, value in PINNED_LOSSES[arm].items():
+        assert got[name] == pytest.approx(value, rel=2e-4, abs=1e-6), (arm, name, got)

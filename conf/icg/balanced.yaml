@@ -1,21 +1,29 @@
-# ICGNet's full recipe (paper eq. 4): L_disp + 100 L_intra + 0.5 L_cross_soft + 0.5 L_cross_hard.
-# Every key is a command-line override, e.g. `icg.cross_layers=6 icg.lambda_intra=0`.
-# A weight of 0 removes its head and term entirely; `icg=none` removes all of them.
+# The balanced recipe: the paper's heads and losses, with each weight set so that the term's
+# gradient on the unary features is 0.1-0.3 of L_disp's (train/grad_ratio_<term>).
+# Chosen ONCE, before any run of the study, by experiments/balance.py on
+# experiments/results/diagnostics/paper_weights_interest.csv (the embedded default, icg=full,
+# the study's schedule, ratios every 10 steps; median over steps 30-100):
+#   intra      0.0305 at weight 100 -> outside [0.1, 0.3]: 100 * 0.2 / 0.0305 = 656 -> 660
+#   cross_soft 0.175  at weight 0.5 -> inside: kept
+#   cross_hard 0.226  at weight 0.5 -> inside: kept
+# Focal loss stays the per-pixel mean: normalised by positives (focal_normalize=positives) its
+# ratio at weight 100 was 3.5 in median but 16 and 43 on single batches (few positives in a
+# crop divide a large sum), a noisier signal for the same direction. Do not tune on the study.
 _target_: icg_lightning.icg.ICG
 _partial_: true # the LightningModule passes feature_channels / feature_stride from the network
-intra_layers: 2 # bottleneck blocks of D_intra (paper ablation: 1, 2, 4)
-cross_layers: 4 # self+cross attention layer pairs of D_cross (paper ablation: 0, 4, 6)
-lambda_intra: 100.0
+intra_layers: 2
+cross_layers: 4
+lambda_intra: 660.0
 lambda_cross_soft: 0.5
 lambda_cross_hard: 0.5
-descriptor_dim: 128 # width of D_cross
+descriptor_dim: 128
 num_heads: 4
 sinkhorn_iters: 20
-use_scores: true # teacher keypoint scores enter the keypoint encoder
-match_tol: 2.0 # px: a GT match is the mutual nearest right keypoint within this distance
-unmatched_tol: 5.0 # px: no right keypoint within this distance proves a keypoint unmatched
-dense_gt: null # null: decided per image from the valid fraction (sparse GT never labels right points unmatched)
+use_scores: true
+match_tol: 2.0
+unmatched_tol: 5.0
+dense_gt: null
 focal_alpha: 0.25
 focal_gamma: 2.0
-intra_target: interest # the teacher map before NMS (paper 3.1); `keypoints`: the post-NMS keypoints only
-focal_normalize: pixels # the mean focal loss; `positives`: each image's sum over its positives (RetinaNet)
+intra_target: interest
+focal_normalize: pixels
