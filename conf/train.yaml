@@ -27,7 +27,7 @@ seed: 12345
 train: true
 test: true
 test_benchmarks: [motorcycle]
-ckpt_path: null # resume training (weights, optimizer, epoch) from this checkpoint
+ckpt_path: null # resume training from this checkpoint; `last`: the newest last.ckpt under hydra.run.dir
 init_from: null # start from these network weights (fine-tuning); a checkpoint or an exported file
 # the metric returned to a Hydra sweeper (Optuna etc.) and used for the best checkpoint
 optimized_metric: val/epe
@@ -44,3 +44,4 @@ module:
   eval_pad_multiple: 32 # test-time padding (replicate), cropped back before the metrics
   image_log_every_n_steps: 200 # TensorBoard pictures (left, GT, prediction, error)
   grad_ratio_every_n_steps: 50 # log train/grad_ratio_<term>: ICG gradient on the unary features over L_disp's
+  stream_record_batches: 3 # data_stream.json: the first batches' ids and crops (pairing fingerprint)

@@ -212,6 +212,19 @@ def test_aggregate_fixture_table(tmp_path):
     assert len(lines) == 1 + len(rows)
 
 
+def test_runs_with_different_data_streams_are_not_paired():
+    stream = [{"id": ["a", "b"], "crop": [[0, 1], [2, 3]]}]
+    other = [{"id": ["a", "c"], "crop": [[0, 1], [2, 3]]}]
+    records = [dict(r, stream=stream) for r in FIXTURE if r["arm"] in ("none", "full")]
+    records[3] = dict(records[3], stream=other)  # full seed 0 drew other batches
+    rows = {(r["benchmark"], r["arm"], r["metric"]): r for r in aggregate(records, "none")}
+    full = rows[("synthetic", "full", "test/epe")]
+    assert full["diff_n"] == 2 and full["unpaired"] == 1
+    assert full["diff_mean"] == pytest.approx(((4.1 - 4.2) + (4.0 - 4.4)) / 2)
+    assert full["n"] == 3  # its own mean still uses every seed
+    assert "2/2 (1 unpaired: other data stream)" in markdown_summary(list(rows.values()), "none")
+
+
 def test_plan_is_seed_major_and_skips_finished(tmp_path):
     cfg = OmegaConf.create(OmegaConf.to_container(STUDY, resolve=False))
     with open_dict(cfg):
@@ -306,7 +319,7 @@ def study_arm_losses(arm: str, tmp_path, data_dir, batch) -> dict[str, float]:
     module.train()
     torch.manual_seed(0)
     losses, _, _ = module.compute_losses(batch)
-    return {name: float(value) for name, value in losses.items()}
+    return {name: float(value.detach()) for name, value in losses.items()}
 
 
 @pytest.mark.parametrize("arm", list(STUDY.arms))

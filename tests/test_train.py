@@ -69,6 +69,9 @@ def test_run_writes_checkpoint_results_and_pictures(trained_run):
     assert (out / "predictions" / "motorcycle.png").is_file()
     assert (out / "checkpoints" / "last.ckpt").is_file()
     assert metrics["val/epe"] == pytest.approx(results["data"]["test/epe"], rel=1e-4)
+    # the data stream's fingerprint: the 2 training batches' sample ids and crop offsets
+    stream = json.loads((out / "data_stream.json").read_text())
+    assert len(stream) == 2 and all(len(b["id"]) == 2 and len(b["crop"]) == 2 for b in stream)
 
 
 def test_checkpoint_has_no_teacher_and_eval_reproduces_test(trained_run, tmp_path):

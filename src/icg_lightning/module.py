@@ -54,6 +54,8 @@ class StereoLitModule(pl.LightningModule):
         grad_ratio_every_n_steps: every N training steps, log for each enabled ICG term the
             norm of its weighted gradient on the unary features over that of ``L_disp``
             (``train/grad_ratio_<term>``; see :meth:`gradient_ratios`). 0: never.
+        stream_record_batches: how many training batches :meth:`record_stream` keeps (the
+            run's ``data_stream.json``).
     """
 
     def __init__(
@@ -68,6 +70,7 @@ class StereoLitModule(pl.LightningModule):
         eval_pad_multiple: int = 32,
         image_log_every_n_steps: int = 200,
         grad_ratio_every_n_steps: int = 50,
+        stream_record_batches: int = 3,
     ) -> None:
         super().__init__()
         self.net = net
@@ -101,6 +104,10 @@ class StereoLitModule(pl.LightningModule):
         self.grad_ratio_every_n_steps = grad_ratio_every_n_steps
         # The resolved model config, stored in checkpoints so eval/export rebuild the bare net.
         self.model_config: dict | None = None
+        # The first training batches' sample ids and crop offsets: a fingerprint of the data
+        # stream, so runs that claim to be paired can prove it (icg_lightning.study).
+        self.stream_record: list[dict[str, Any]] = []
+        self.stream_record_batches = int(stream_record_batches)
         # one metric per eval loader (and per pixel subset at test), created on first use
         self.val_metrics = nn.ModuleDict()
         self.test_metrics = nn.ModuleDict()
@@ -176,7 +183,22 @@ class StereoLitModule(pl.LightningModule):
             if name in losses
         }
 
+    def record_stream(self, batch: dict[str, Any]) -> None:
+        """Keep the step, sample ids and crop offsets of the first training batches."""
+        meta = batch.get("meta") or {}
+        if len(self.stream_record) >= self.stream_record_batches or "id" not in meta:
+            return
+        crop = meta.get("crop")
+        self.stream_record.append(
+            {
+                "step": int(self.global_step),
+                "id": [str(i) for i in meta["id"]],
+                "crop": crop.tolist() if isinstance(crop, Tensor) else None,
+            }
+        )
+
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
+        self.record_stream(batch)
         losses, stats, out = self.compute_losses(batch)
         bs = batch["left"].shape[0]
         every = self.grad_ratio_every_n_steps

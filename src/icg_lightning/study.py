@@ -166,6 +166,10 @@ def summarise_training(metrics_csv: str | Path, last: int = 100) -> dict[str, fl
     return out
 
 
+def _read_json(path: Path) -> Any:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
 def run_one(run: PlannedRun, cfg: DictConfig) -> Path | None:
     """Train one (arm, seed) and write its JSON; ``None`` when the run failed."""
     run.run_dir.mkdir(parents=True, exist_ok=True)
@@ -195,6 +199,7 @@ def run_one(run: PlannedRun, cfg: DictConfig) -> Path | None:
         "wall_s": round(wall, 1),
         "threads": int(cfg.threads),
         "results": json.loads(results_path.read_text()),
+        "stream": _read_json(run.run_dir / "data_stream.json"),
         "training": summarise_training(run.run_dir / "csv" / "metrics.csv"),
     }
     run.result_path.parent.mkdir(parents=True, exist_ok=True)
@@ -239,8 +244,13 @@ def aggregate(records: Iterable[dict[str, Any]], baseline: str = "none") -> list
     """One row per (benchmark, arm, metric) from the runs' JSON records.
 
     Each row: ``benchmark, arm, metric, n, mean, std`` and, for arms other than the baseline,
-    ``diff_n, diff_mean, ci_low, ci_high, wins`` over the seeds both arms have.
+    ``diff_n, diff_mean, ci_low, ci_high, wins`` over the seeds both arms have *with the same
+    data stream* (``stream``, the first batches' ids and crops that ``train`` records): two runs
+    of one seed whose streams differ (made at revisions that draw batches differently) are not
+    a pair, and ``unpaired`` counts the seeds left out for that.
     """
+    records = list(records)
+    streams = {(r["arm"], int(r["seed"])): r.get("stream") for r in records}
     values: dict[tuple[str, str, str], dict[int, float]] = {}
     for r in records:
         for bench, metrics in r["results"].items():
@@ -266,7 +276,10 @@ def aggregate(records: Iterable[dict[str, Any]], baseline: str = "none") -> list
                     "std": std,
                 }
                 base = values.get((bench, baseline, key), {})
-                common = sorted(set(per_seed) & set(base))
+                both = sorted(set(per_seed) & set(base))
+                common = [s for s in both if streams[(arm, s)] == streams[(baseline, s)]]
+                if len(common) < len(both):
+                    row["unpaired"] = len(both) - len(common)
                 if arm != baseline and common:
                     diff = paired_difference(
                         [per_seed[s] for s in common], [base[s] for s in common]
@@ -314,6 +327,8 @@ def markdown_summary(rows: list[dict[str, Any]], baseline: str = "none") -> str:
                 wins = f"{epe['wins']}/{epe['diff_n']}"
             else:
                 delta, wins = "–", "–"
+            if epe.get("unpaired"):
+                wins += f" ({epe['unpaired']} unpaired: other data stream)"
             lines.append("| " + " | ".join([arm, str(n), *cells, delta, wins]) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -341,6 +356,7 @@ def write_summary(results_dir: str | Path, baseline: str = "none") -> tuple[Path
         "ci_low",
         "ci_high",
         "wins",
+        "unpaired",
     ]
     with table.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=fields)

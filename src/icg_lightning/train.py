@@ -12,6 +12,7 @@ benchmark into the run folder. Returns the value of ``optimized_metric`` for Hyd
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ import lightning.pytorch as pl
 import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from icg_lightning.callbacks import find_last_checkpoint
 from icg_lightning.checkpoints import load_checkpoint, network_state_dict
 from icg_lightning.utils import (
     benchmark_config,
@@ -99,8 +101,14 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 
     metrics: dict[str, Any] = {}
     if cfg.get("train", True):
-        trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+        ckpt_path = cfg.get("ckpt_path")
+        if ckpt_path == "last":
+            ckpt_path = str(find_last_checkpoint(out_dir))
+        trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
         metrics.update({k: float(v) for k, v in trainer.callback_metrics.items()})
+        if module.stream_record and trainer.is_global_zero:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            (out_dir / "data_stream.json").write_text(json.dumps(module.stream_record))
 
     if cfg.get("test", True):
         best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""

@@ -18,18 +18,58 @@ Lightning passes the index as ``dataloader_idx``).
 from __future__ import annotations
 
 import logging
+import random
 from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
+from torchdata.stateful_dataloader import StatefulDataLoader
 
-__all__ = ["StereoDataModule"]
+__all__ = ["RandomStateDataset", "StereoDataModule"]
 
 log = logging.getLogger(__name__)
 
 DatasetFactory = Callable[..., Dataset]
+
+
+class RandomStateDataset(Dataset):
+    """A dataset whose ``state_dict`` is the random state of the process that reads it.
+
+    Augmentations draw from the global generators of the loader's worker processes (torch,
+    NumPy, ``random``). ``StatefulDataLoader`` asks each worker's dataset for its state with
+    every batch and gives it back on resume, so wrapping the training set in this class makes a
+    resumed run draw the same crops as the run it continues. Indexing is passed through.
+    """
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> Any:
+        return self.dataset[index]
+
+    def state_dict(self) -> dict[str, Any]:
+        # Plain lists and tensors only: checkpoints are read with torch.load(weights_only=True).
+        kind, keys, pos, has_gauss, gauss = np.random.get_state()
+        version, internal, gauss_next = random.getstate()
+        return {
+            "torch": torch.get_rng_state(),
+            "numpy": [kind, keys.tolist(), int(pos), int(has_gauss), float(gauss)],
+            "python": [version, list(internal), gauss_next],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        torch.set_rng_state(state["torch"])
+        kind, keys, pos, has_gauss, gauss = state["numpy"]
+        np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))
+        version, internal, gauss_next = state["python"]
+        random.setstate((version, tuple(internal), gauss_next))
 
 
 class StereoDataModule(L.LightningDataModule):
@@ -115,10 +155,17 @@ class StereoDataModule(L.LightningDataModule):
         return self.datasets[split]
 
     def _loader(self, dataset: Dataset, batch_size: int, train: bool) -> DataLoader:
+        if not train:
+            loader_class = DataLoader
+        else:
+            # A resumed run continues the stream where it stopped: StatefulDataLoader saves the
+            # sampler's position in the checkpoint (Lightning stores any loader's state_dict),
+            # and RandomStateDataset its workers' random state (the crops).
+            loader_class, dataset = StatefulDataLoader, RandomStateDataset(dataset)
         generator = None
         if train and self.seed is not None:
             generator = torch.Generator().manual_seed(self.seed)
-        return DataLoader(
+        return loader_class(
             dataset,
             batch_size=batch_size,
             shuffle=train,

@@ -1,0 +1,84 @@
+"""Callbacks: the resumable ``last.ckpt`` and finding it again.
+
+Two checkpoints serve two purposes and are kept apart (``conf/callbacks/default.yaml``):
+
+* the best one by ``val/epe``, written by Lightning's ``ModelCheckpoint`` only after a validation,
+  so an unvalidated state can never become "best";
+* ``last.ckpt`` (:class:`LastCheckpoint`), written every ``every_n_train_steps`` steps and at the
+  end of training whatever the metric does: a killed run loses at most N steps, and the final
+  weights of a run are always on disk.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import lightning.pytorch as pl
+from lightning.pytorch.callbacks import Callback
+
+log = logging.getLogger(__name__)
+
+__all__ = ["LastCheckpoint", "find_last_checkpoint"]
+
+LAST_NAME = "last.ckpt"
+
+
+class LastCheckpoint(Callback):
+    """Write ``<dirpath>/last.ckpt`` every N training steps and when training ends.
+
+    The file is written beside itself and renamed into place, so a run killed while saving
+    leaves the previous ``last.ckpt`` whole. It holds everything ``trainer.fit(ckpt_path=...)``
+    needs to continue at the same global step: weights, optimizer, scheduler, the loops'
+    progress and the training loader's state (``StatefulDataLoader``).
+
+    Args:
+        dirpath: the folder (the run's ``checkpoints/``).
+        every_n_train_steps: save when the global step is a multiple of it (0: only at the end).
+    """
+
+    def __init__(self, dirpath: str | Path, every_n_train_steps: int = 100) -> None:
+        if every_n_train_steps < 0:
+            raise ValueError(f"every_n_train_steps must be >= 0, got {every_n_train_steps}")
+        self.dirpath = Path(dirpath)
+        self.every_n_train_steps = int(every_n_train_steps)
+        self._saved_step: int | None = None
+
+    @property
+    def path(self) -> Path:
+        return self.dirpath / LAST_NAME
+
+    def save(self, trainer: pl.Trainer) -> None:
+        if self._saved_step == trainer.global_step:
+            return
+        tmp = self.dirpath / f".{LAST_NAME}.tmp"
+        trainer.save_checkpoint(tmp)  # every rank takes part; rank 0 writes
+        if trainer.is_global_zero:
+            os.replace(tmp, self.path)
+        self._saved_step = trainer.global_step
+
+    def on_train_batch_end(self, trainer: pl.Trainer, *args) -> None:
+        every = self.every_n_train_steps
+        if every and trainer.global_step % every == 0:
+            self.save(trainer)
+
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self.save(trainer)
+
+
+def find_last_checkpoint(run_dir: str | Path) -> Path:
+    """The newest ``last.ckpt`` under ``run_dir`` (``ckpt_path=last``).
+
+    Raises:
+        FileNotFoundError: naming the folder searched and how to point at the killed run.
+    """
+    run_dir = Path(run_dir)
+    found = sorted(run_dir.rglob(LAST_NAME), key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise FileNotFoundError(
+            f"ckpt_path=last: no {LAST_NAME} under {run_dir}; resume a run by giving its folder, "
+            f"e.g. hydra.run.dir=logs/train/runs/<date>_<time> ckpt_path=last"
+        )
+    log.info("resuming from %s", found[-1])
+    return found[-1]

@@ -1,0 +1,108 @@
+"""Resumable runs: a CPU run killed with SIGKILL mid-epoch continues where it stopped."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from conftest import TINY_SYNTHETIC
+from icg_lightning.callbacks import LastCheckpoint, find_last_checkpoint
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _command(run_dir: Path, data_dir: Path, *extra: str) -> list[str]:
+    overrides = [
+        *TINY_SYNTHETIC,
+        "data.num_workers=2",  # worker processes: their random state must come back too
+        "data.train_dataset.transform.height=48",  # random crops of the 64x128 pairs
+        "data.train_dataset.transform.width=96",
+        "icg=none",
+        "seed=5",
+        "trainer.max_steps=12",  # 4 epochs of 3 batches: the kill and the resume cross epochs
+        "trainer.max_epochs=-1",
+        "trainer.limit_val_batches=0",
+        "test=false",
+        "logger=csv",
+        "callbacks.last_checkpoint.every_n_train_steps=4",
+        "module.stream_record_batches=100",
+        "module.image_log_every_n_steps=0",
+        f"paths.data_dir={data_dir}",
+        f"hydra.run.dir={run_dir}",
+    ]
+    return [sys.executable, "-m", "icg_lightning.train", *overrides, *extra]
+
+
+def _run(command: list[str]) -> None:
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+
+
+def _final_state(run_dir: Path) -> dict:
+    ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    return {
+        "step": ckpt["global_step"],
+        "lr": ckpt["optimizer_states"][0]["param_groups"][0]["lr"],
+        "weights": ckpt["state_dict"],
+    }
+
+
+@pytest.mark.slow
+def test_sigkill_mid_epoch_then_resume_matches_the_uninterrupted_run(tmp_path, data_dir):
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    _run(_command(whole, data_dir))
+
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    victim = subprocess.Popen(
+        _command(killed, data_dir),
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    last = killed / "checkpoints" / "last.ckpt"
+    deadline = time.time() + 300
+    while not last.is_file() and time.time() < deadline and victim.poll() is None:
+        time.sleep(0.05)
+    assert last.is_file(), "the run never wrote last.ckpt"
+    victim.send_signal(signal.SIGKILL)  # step 4: epoch 1, after its first batch
+    victim.wait()
+    saved_step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+    assert saved_step in (4, 8) and saved_step % 3 != 0  # mid-epoch
+
+    _run(_command(killed, data_dir, "ckpt_path=last"))
+
+    a, b = _final_state(whole), _final_state(killed)
+    assert a["step"] == b["step"] == 12
+    assert b["lr"] == pytest.approx(a["lr"], rel=1e-12)
+    # The steps after the resume saw the batches the uninterrupted run saw at those steps.
+    stream_a = {r["step"]: r for r in json.loads((whole / "data_stream.json").read_text())}
+    stream_b = json.loads((killed / "data_stream.json").read_text())
+    assert [r["step"] for r in stream_b] == list(range(saved_step, 12))
+    for r in stream_b:
+        assert r["id"] == stream_a[r["step"]]["id"] and r["crop"] == stream_a[r["step"]]["crop"]
+    for name, value in a["weights"].items():
+        assert torch.allclose(value.float(), b["weights"][name].float(), atol=1e-5), name
+
+
+def test_find_last_checkpoint_newest_and_message(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"no last.ckpt under .*hydra.run.dir="):
+        find_last_checkpoint(tmp_path)
+    old = tmp_path / "a" / "last.ckpt"
+    new = tmp_path / "b" / "checkpoints" / "last.ckpt"
+    for path in (old, new):
+        path.parent.mkdir(parents=True)
+        path.write_bytes(b"x")
+    os.utime(old, (1, 1))
+    assert find_last_checkpoint(tmp_path) == new
+    with pytest.raises(ValueError, match="every_n_train_steps"):
+        LastCheckpoint(tmp_path, every_n_train_steps=-1)
