@@ -10,7 +10,8 @@
 # batches (train.build, tested in tests/test_study.py); arms differ only in their losses. A run
 # writes experiments/results/study/<arm>_seed<S>.json when it has finished; a run whose JSON
 # exists is skipped, so the study fills in over several sittings. A run that is interrupted
-# leaves no JSON and starts again from step 0 next time (a run is 30-50 min on 2 cores).
+# leaves no JSON but its last.ckpt (every 100 steps): the next sitting resumes it there
+# (ckpt_path=last), with the same batches (tests/test_resume.py). A run is 30-50 min on 2 cores.
 defaults:
   - _self_
   - paths: default
@@ -35,7 +36,8 @@ common:
   - trainer.max_steps=${steps}
   - trainer.max_epochs=-1
   - trainer.limit_val_batches=0
-  - callbacks=none
+  - ~callbacks.model_checkpoint # nothing is validated, so there is no best checkpoint
+  - callbacks.last_checkpoint.every_n_train_steps=100 # an interrupted run resumes from here
   - logger=csv
   - trainer.log_every_n_steps=25
   - module.image_log_every_n_steps=0

@@ -87,7 +87,8 @@ def test_sigkill_mid_epoch_then_resume_matches_the_uninterrupted_run(tmp_path, d
     # The steps after the resume saw the batches the uninterrupted run saw at those steps.
     stream_a = {r["step"]: r for r in json.loads((whole / "data_stream.json").read_text())}
     stream_b = json.loads((killed / "data_stream.json").read_text())
-    assert [r["step"] for r in stream_b] == list(range(saved_step, 12))
+    # the record made before the kill came back with the checkpoint: the whole run's stream
+    assert [r["step"] for r in stream_b] == list(range(12))
     for r in stream_b:
         assert r["id"] == stream_a[r["step"]]["id"] and r["crop"] == stream_a[r["step"]]["crop"]
     for name, value in a["weights"].items():

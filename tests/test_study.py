@@ -19,6 +19,7 @@ from icg_lightning.study import (
     pending,
     plan,
     summarise_training,
+    train_command,
     write_summary,
 )
 from icg_lightning.train import build
@@ -244,6 +245,15 @@ def test_plan_is_seed_major_and_skips_finished(tmp_path):
     full0.result_path.write_text("{}")
     todo = pending(cfg)
     assert len(todo) == len(runs) - 1 and ("full", 0) not in [(r.arm, r.seed) for r in todo]
+    # An interrupted run (a last.ckpt, no JSON) resumes instead of starting again.
+    none0 = runs[0]
+    command, resumed = train_command(none0, cfg)
+    assert not resumed and "ckpt_path=last" not in command
+    assert command[:3] == ["nice", "-n", "10"] and f"hydra.run.dir={none0.run_dir}" in command
+    (none0.run_dir / "checkpoints").mkdir(parents=True)
+    (none0.run_dir / "checkpoints" / "last.ckpt").write_bytes(b"")
+    command, resumed = train_command(none0, cfg)
+    assert resumed and command[-1] == "ckpt_path=last"
     with open_dict(cfg):
         cfg.only = ["full"]
         cfg.seeds = [5]

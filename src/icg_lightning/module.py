@@ -329,9 +329,12 @@ class StereoLitModule(pl.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         if self.model_config is not None:
             checkpoint["model_config"] = self.model_config
+        # a resumed run keeps the fingerprint of the stream from its first step
+        checkpoint["stream_record"] = list(self.stream_record)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self.model_config = checkpoint.get("model_config", self.model_config)
+        self.stream_record = list(checkpoint.get("stream_record", self.stream_record))
 
     def _log_images(self, stage: str, batch: dict[str, Any], pred: Tensor) -> None:
         experiment = getattr(self.logger, "experiment", None)

@@ -170,15 +170,28 @@ def _read_json(path: Path) -> Any:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+def train_command(run: PlannedRun, cfg: DictConfig) -> tuple[list[str], bool]:
+    """The training command of ``run`` and whether it resumes an interrupted sitting.
+
+    A run folder holding a ``last.ckpt`` but no JSON was interrupted: it goes on from there
+    (``ckpt_path=last``) instead of starting again.
+    """
+    command = [sys.executable, "-m", "icg_lightning.train", *run.overrides]
+    command.append(f"hydra.run.dir={run.run_dir}")
+    resumed = run.run_dir.is_dir() and any(run.run_dir.rglob("last.ckpt"))
+    if resumed:
+        command.append("ckpt_path=last")
+    if cfg.nice:
+        command = ["nice", "-n", str(cfg.nice), *command]
+    return command, resumed
+
+
 def run_one(run: PlannedRun, cfg: DictConfig) -> Path | None:
     """Train one (arm, seed) and write its JSON; ``None`` when the run failed."""
     run.run_dir.mkdir(parents=True, exist_ok=True)
-    command = [sys.executable, "-m", "icg_lightning.train", *run.overrides]
-    command.append(f"hydra.run.dir={run.run_dir}")
-    if cfg.nice:
-        command = ["nice", "-n", str(cfg.nice), *command]
+    command, resumed = train_command(run, cfg)
     env = dict(os.environ, OMP_NUM_THREADS=str(cfg.threads), PYTHONUNBUFFERED="1")
-    log.info("study: %s seed %d -> %s", run.arm, run.seed, run.run_dir)
+    log.info("study: %s seed %d -> %s%s", run.arm, run.seed, run.run_dir, " (resumed)" * resumed)
     revision = git_revision(cfg.paths.work_dir)
     start = time.time()
     with (run.run_dir / "study_train.log").open("w") as out:
@@ -196,7 +209,8 @@ def run_one(run: PlannedRun, cfg: DictConfig) -> Path | None:
         "overrides": list(run.overrides),
         "command": " ".join(command),
         "git": revision,
-        "wall_s": round(wall, 1),
+        "wall_s": round(wall, 1),  # of this sitting only when resumed
+        "resumed": resumed,
         "threads": int(cfg.threads),
         "results": json.loads(results_path.read_text()),
         "stream": _read_json(run.run_dir / "data_stream.json"),
