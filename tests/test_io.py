@@ -1,5 +1,6 @@
 """File formats: PFM (both byte orders, PF/Pf, row order), KITTI PNG, images, error messages."""
 
+import re
 import struct
 
 import cv2
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 
 from icg_lightning.data.io import (
+    DataFileError,
     StereoFileError,
     read_image,
     read_kitti_disparity,
@@ -120,3 +122,133 @@ def test_mask_png_threshold(tmp_path):
     cv2.imwrite(str(tmp_path / "m.png"), np.array([[255, 128, 0]], np.uint8))
     np.testing.assert_array_equal(read_mask_png(tmp_path / "m.png"), [[True, False, False]])
     np.testing.assert_array_equal(read_mask_png(tmp_path / "m.png", 128), [[True, True, False]])
+
+
+def _pfm_bytes(values, width, height, scale=b"-1.0", magic=b"Pf", endian="<"):
+    """A PFM written by hand: header lines, then the values as given (bottom row first)."""
+    payload = np.asarray(values, dtype=endian + "f4").tobytes()
+    return magic + b"\n" + f"{width} {height}\n".encode() + scale + b"\n" + payload
+
+
+def test_error_type_is_value_and_os_error_and_keeps_the_path(tmp_path):
+    assert DataFileError is StereoFileError
+    assert issubclass(StereoFileError, ValueError) and issubclass(StereoFileError, OSError)
+    with pytest.raises(StereoFileError) as info:
+        read_pfm(tmp_path / "nope.pfm")
+    assert info.value.path == tmp_path / "nope.pfm" and str(info.value).endswith("nope.pfm")
+
+
+@pytest.mark.parametrize(
+    ("scale", "message"),
+    [
+        (b"0", r"PFM scale b'0' is not a finite non-zero number: .*s.pfm \(its sign gives"),
+        (b"-0.0", "PFM scale b'-0.0' is not a finite non-zero number"),
+        (b"nan", "PFM scale b'nan' is not a finite non-zero number"),
+        (b"-inf", "PFM scale b'-inf' is not a finite non-zero number"),
+        (b"abc", "PFM scale b'abc' is not a finite non-zero number"),
+        (b"", "PFM scale b'' is not a finite non-zero number"),
+    ],
+)
+def test_pfm_scale_must_be_finite_and_non_zero(tmp_path, scale, message):
+    (tmp_path / "s.pfm").write_bytes(_pfm_bytes([1, 2, 3, 4, 5, 6], 3, 2, scale=scale))
+    with pytest.raises(StereoFileError, match=message):
+        read_pfm(tmp_path / "s.pfm")
+
+
+@pytest.mark.parametrize(
+    ("size_line", "message"),
+    [
+        (b"0 2", r"PFM size 0x2 is empty: .*d.pfm"),
+        (b"3 0", r"PFM size 3x0 is empty: .*d.pfm"),
+        (b"-3 2", r"malformed PFM size line b'-3 2\\n': .*d.pfm \(expected '<width> <height>'\)"),
+        (b"3x2", r"malformed PFM size line b'3x2\\n'"),
+        (b"3 2 1", r"malformed PFM size line"),
+    ],
+)
+def test_pfm_size_line_must_be_two_positive_integers(tmp_path, size_line, message):
+    data = b"Pf\n" + size_line + b"\n-1.0\n" + struct.pack("<6f", 1, 2, 3, 4, 5, 6)
+    (tmp_path / "d.pfm").write_bytes(data)
+    with pytest.raises(StereoFileError, match=message):
+        read_pfm(tmp_path / "d.pfm")
+
+
+def test_pfm_payload_must_match_the_header_exactly(tmp_path):
+    path = tmp_path / "p.pfm"
+    path.write_bytes(_pfm_bytes([1, 2, 3, 4, 5, 6], 3, 2) + b"\x00" * 8)
+    with pytest.raises(
+        StereoFileError, match=r"PFM has 8 bytes after its 3x2x1 image \(32 payload bytes, 24 "
+    ):
+        read_pfm(path)
+    path.write_bytes(_pfm_bytes([1, 2, 3, 4, 5, 6], 3, 2) + b"\n")  # one byte is enough
+    with pytest.raises(StereoFileError, match=r"PFM has 1 bytes after .*p.pfm \(the header's"):
+        read_pfm(path)
+    # a header that claims fewer rows than the file holds is the same lie
+    path.write_bytes(_pfm_bytes([1, 2, 3, 4, 5, 6], 3, 1))
+    with pytest.raises(StereoFileError, match="PFM has 12 bytes after its 3x1x1 image"):
+        read_pfm(path)
+    path.write_bytes(_pfm_bytes([], 3, 2))  # header only: no silent empty array
+    with pytest.raises(StereoFileError, match="truncated PFM: 0 values, expected 6"):
+        read_pfm(path)
+    path.write_bytes(_pfm_bytes([1, 2, 3, 4, 5, 6], 3, 2, magic=b"PF"))  # PF = 3 channels
+    with pytest.raises(StereoFileError, match=r"truncated PFM: 6 values, expected 18 \(3x2x3"):
+        read_pfm(path)
+
+
+def test_pfm_wrong_byte_order_is_refused_as_a_disparity(tmp_path):
+    # little-endian data under a "+1.0" (big-endian) scale line: the user's 4e-40 .. 3e38 values
+    path = tmp_path / "bo.pfm"
+    values = [1.0, 2.5, 3.0, 5.75, 0.125, 6.0]
+    path.write_bytes(_pfm_bytes(values, 6, 1, scale=b"1.0", endian="<"))
+    with pytest.raises(
+        StereoFileError,
+        match=r"implausible disparities in PFM: 6 of 6 finite values \(e.g. 4.601e-41\) are "
+        r"outside \[-1, 7\] px or non-zero below 1e-10: .*bo.pfm \(the scale line says "
+        r"big-endian, but read as little-endian every value is a plausible disparity",
+    ):
+        read_pfm(path, max_disparity="width")
+    path.write_bytes(_pfm_bytes(values, 6, 1, scale=b"-1.0", endian=">"))
+    with pytest.raises(StereoFileError, match="says little-endian, but read as big-endian every"):
+        read_pfm(path, max_disparity="width")
+    path.write_bytes(_pfm_bytes(values, 6, 1, scale=b"-1.0", endian="<"))
+    np.testing.assert_array_equal(read_pfm(path, max_disparity="width"), [values])
+
+
+def test_pfm_disparity_check_bounds(tmp_path):
+    path = tmp_path / "b.pfm"
+    # 0, inf ("unknown", Middlebury) and nan are allowed; so is the tolerance of 1 px each side
+    ok = np.array([[0.0, np.inf, np.nan, -1.0, 5.0, 7.0]], np.float32)
+    for little_endian in (True, False):
+        write_pfm(path, ok, little_endian=little_endian)
+        np.testing.assert_array_equal(read_pfm(path, max_disparity="width"), ok)
+    for bad, shown in ((-1.5, "-1.5"), (7.25, "7.25"), (1e-20, "1e-20"), (-3e38, "-3e+38")):
+        write_pfm(path, np.array([[1.0, 2.0, bad, 3.0, 4.0, 5.0]], np.float32))
+        with pytest.raises(
+            StereoFileError, match=rf"1 of 6 finite values \(e\.g\. {re.escape(shown)}\)"
+        ):
+            read_pfm(path, max_disparity="width")
+    # an explicit limit (Middlebury's ndisp) and tolerance
+    write_pfm(path, np.array([[1.0, 12.5]], np.float32))
+    assert read_pfm(path, max_disparity=12).shape == (1, 2)
+    with pytest.raises(StereoFileError, match=r"outside \[0, 12\] px"):
+        read_pfm(path, max_disparity=12, tolerance=0.0)
+    assert read_pfm(path).shape == (1, 2)  # no limit asked: any float goes
+    with pytest.raises(ValueError, match="max_disparity must be >= 0, 'width' or None"):
+        read_pfm(path, max_disparity="height")
+
+
+def test_kitti_png_three_channel_16_bit_is_refused(tmp_path):
+    # the user's file: d = 5 px as 1280 in all three channels, once read as 0.57 px
+    rgb = tmp_path / "rgb16.png"
+    cv2.imwrite(str(rgb), np.full((2, 3, 3), 1280, np.uint16))
+    with pytest.raises(
+        StereoFileError,
+        match=r"KITTI disparity must be a 16-bit PNG with 1 channel, got uint16 with 3 "
+        r"channels: .*rgb16.png \(a disparity saved as an 8-bit or colour image",
+    ):
+        read_kitti_disparity(rgb)
+    cv2.imwrite(str(rgb), np.full((2, 3, 4), 1280, np.uint16))
+    with pytest.raises(StereoFileError, match="got uint16 with 4 channels"):
+        read_kitti_disparity(rgb)
+    cv2.imwrite(str(tmp_path / "e.png"), np.ones((2, 2), np.uint8))
+    with pytest.raises(StereoFileError, match="got uint8 with 1 channel: .*e.png"):
+        read_kitti_disparity(tmp_path / "e.png")

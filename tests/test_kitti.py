@@ -188,3 +188,21 @@ def test_data_configs_build_loaders(tmp_path, option):
         test = next(iter(dm.test_dataloader()))
         assert len(dm.datasets["test"]["test"]) == 5  # split all, uncropped
         assert test["left"].shape == (1, 3, H, W) and test["meta"]["size"].tolist() == [[H, W]]
+
+
+def test_colour_or_8_bit_ground_truth_names_the_file(tmp_path):
+    """A GT PNG saved through an image tool (RGB or 8-bit) is refused, not converted to gray."""
+    root = make_kitti(tmp_path, 2015)
+    rgb = np.repeat(_raw_disp(0)[..., None], 3, axis=2)  # 16-bit, 3 channels, same values
+    cv2.imwrite(str(root / "training/disp_occ_0/000000_10.png"), rgb)
+    cv2.imwrite(str(root / "training/disp_noc_0/000001_10.png"), np.ones((H, W), np.uint8))
+    ds = KittiDataset(root, split="all")
+    with pytest.raises(
+        StereoFileError,
+        match=r"KITTI disparity must be a 16-bit PNG with 1 channel, got uint16 with 3 channels: "
+        r".*disp_occ_0/000000_10.png",
+    ):
+        ds[0]
+    with pytest.raises(StereoFileError, match=r"got uint8 with 1 channel: .*disp_noc_0/000001"):
+        ds[1]
+    assert ds[2]["disp"][0, 0, 0].item() == pytest.approx(2 + 1.5)

@@ -135,3 +135,108 @@ def test_middlebury_h_config_builds_the_test_loader(root):
     batch = next(iter(dm.test_dataloader()))
     assert batch["left"].shape == (1, 3, H, W) and batch["meta"]["id"] == ["Adirondack"]
     assert batch["meta"]["ndisp"].tolist() == [73]
+
+
+def _calib_text(**changes) -> str:
+    """The fixture's calib.txt with lines replaced (``key=None`` drops that line)."""
+    lines = CALIB.format(width=W, height=H, ndisp=73).splitlines()
+    out = []
+    for line in lines:
+        key = line.split("=")[0].strip()
+        if key in changes:
+            if changes[key] is not None:
+                out.append(changes[key])
+            continue
+        out.append(line)
+    return "\n".join(out) + "\n"
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        (
+            _calib_text(ndisp="ndisp=abc"),
+            r"calib.txt line 7 'ndisp=abc': ndisp must be an integer >= 1, got 'abc': "
+            r".*S/calib.txt$",
+        ),
+        (
+            _calib_text(width="width=0"),
+            r"calib.txt line 5 'width=0': width must be an integer >= 1, got '0': .*calib.txt",
+        ),
+        (_calib_text(ndisp="ndisp=7.5"), "ndisp must be an integer >= 1, got '7.5'"),
+        (_calib_text(height="height=nan"), "height must be an integer >= 1, got 'nan'"),
+        (_calib_text(baseline="baseline= -176.2"), "baseline must be a number > 0, got '-176.2'"),
+        (_calib_text(doffs="doffs=inf"), "doffs must be a plain finite number, got 'inf'"),
+        (_calib_text(isint="isint=2"), r"isint must be an integer in \[0, 1\], got '2'"),
+        (
+            _calib_text(cam0="cam0=[ 1038.018 0 322.037 ; 0 1038.018 243.393 ]"),
+            r"cam0 must be a camera matrix \[fx 0 cx; 0 fy cy; 0 0 1\] with fx, fy > 0",
+        ),
+        (
+            _calib_text(ndisp="ndisp 73"),
+            r"calib.txt line 7 'ndisp 73' has no '=': .*calib.txt \(lines are key=value\)",
+        ),
+        (
+            _calib_text(ndisp=None),
+            r"calib.txt lacks ndisp: .*calib.txt \(a Middlebury 2014 calib.txt has the keys "
+            r"cam0, cam1, doffs, baseline, width, height, ndisp, isint, vmin, vmax",
+        ),
+        (_calib_text(vmax=None, vmin=None), "calib.txt lacks vmin, vmax"),
+        (_calib_text(ndisp="width=6"), "calib.txt line 7 'width=6' repeats the key 'width'"),
+        (
+            _calib_text(ndisp="nd isp=73"),
+            r"line 7 'nd isp=73' has the unknown key 'nd isp': .*calib.txt \(Middlebury 2014 "
+            r"keys are cam0, cam1, doffs, baseline, width, height, ndisp, isint, vmin, vmax, "
+            r"dyavg, dymax\)",
+        ),
+        (_calib_text(ndisp="ndisp="), "line 7 'ndisp=' has no value for ndisp"),
+        (
+            _calib_text(ndisp="ndisp=50"),
+            "calib.txt has vmin=8, vmax=65, ndisp=50; Middlebury has 0 <= vmin <= vmax <= ndisp",
+        ),
+        (_calib_text() + "dyavg=0\xe9\n", r"calib.txt is not ASCII text \(byte \d+\)"),
+    ],
+)
+def test_bad_calib_names_the_file_line_and_rule(tmp_path, text, message):
+    path = tmp_path / "S" / "calib.txt"
+    path.parent.mkdir()
+    path.write_bytes(text.encode("latin-1"))
+    with pytest.raises(StereoFileError, match=message) as info:
+        read_middlebury_calib(path)
+    assert str(path) in str(info.value) and isinstance(info.value, ValueError)
+
+
+def test_calib_optional_keys_and_blank_lines(tmp_path):
+    path = tmp_path / "calib.txt"
+    path.write_text("\n" + _calib_text() + "dyavg=0.5\n\n  dymax = 2 \r\n\n")
+    calib = read_middlebury_calib(path)
+    assert calib["dyavg"] == 0.5 and calib["dymax"] == 2 and calib["ndisp"] == 73
+
+
+def test_disparity_in_the_wrong_byte_order_is_refused(root):
+    # the fixture's values as little-endian floats under a big-endian "+1.0" scale line
+    path = root / "trainingH/Adirondack/disp0GT.pfm"
+    data = path.read_bytes()
+    path.write_bytes(data.replace(b"\n-1.0\n", b"\n1.0\n", 1))
+    ds = MiddleburyDataset(root)
+    with pytest.raises(
+        StereoFileError,
+        match=r"implausible disparities in PFM: .* outside \[-1, 74\] px .*Adirondack/"
+        r"disp0GT.pfm \(the scale line says big-endian, but read as little-endian",
+    ):
+        ds[0]
+    assert ds[1]["meta"]["id"] == "Motorcycle"
+
+
+def test_disparity_beyond_ndisp_or_of_another_size_is_refused(tmp_path):
+    make_scene(tmp_path / "trainingH" / "S", right_disp=True)  # GT goes up to 23.25
+    calib = _calib_text(ndisp="ndisp=20", vmin="vmin=1", vmax="vmax=19")
+    (tmp_path / "trainingH/S/calib.txt").write_text(calib)
+    with pytest.raises(StereoFileError, match=r"outside \[-1, 21\] px .*S/disp0GT.pfm"):
+        MiddleburyDataset(tmp_path)[0]
+    make_scene(tmp_path / "trainingH" / "S", right_disp=True)
+    write_pfm(tmp_path / "trainingH/S/disp1GT.pfm", np.ones((H, W + 1), np.float32))
+    with pytest.raises(
+        StereoFileError, match=r"S: disp1GT.pfm is \(4, 7\), im0.png is \(4, 6\): .*disp1GT.pfm"
+    ):
+        MiddleburyDataset(tmp_path)[0]

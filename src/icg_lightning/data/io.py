@@ -1,7 +1,10 @@
 """File formats of the stereo benchmarks: PFM, KITTI 16-bit PNG, 8/16-bit images.
 
-Every reader raises an error that names the file when it is missing or cannot be decoded, so a
-broken download never surfaces as a bare traceback from deep inside a data loader.
+Every reader raises :class:`StereoFileError` (also available as ``DataFileError``) when a file
+is missing, cannot be decoded, or holds something its format or its caller rules out. The
+message always names the file, says what is wrong and, where there is one, what to do, so a
+broken download never surfaces as a bare traceback from deep inside a data loader, and a file
+that lies (a wrong byte order, a header that disagrees with the data) is never returned.
 
 Conventions:
     * images are returned as float32 ``HxWx3`` RGB in ``[0, 1]``;
@@ -11,6 +14,7 @@ Conventions:
 
 from __future__ import annotations
 
+import io
 import re
 from pathlib import Path
 
@@ -18,6 +22,8 @@ import cv2
 import numpy as np
 
 __all__ = [
+    "DISPARITY_TOLERANCE",
+    "DataFileError",
     "StereoFileError",
     "read_image",
     "write_image",
@@ -28,16 +34,53 @@ __all__ = [
     "read_mask_png",
 ]
 
+#: Slack in pixels of :func:`read_pfm`'s disparity check (sub-pixel ground truth at a border).
+DISPARITY_TOLERANCE = 1.0
+# No camera measures a disparity this small but non-zero; a wrong byte order turns round
+# values (1.0, 2.5, 37.5, ...) into numbers of about 1e-40.
+_MIN_NONZERO_DISPARITY = 1e-10
 
-class StereoFileError(OSError):
-    """A dataset file is missing or cannot be decoded. The message names the file."""
+
+class StereoFileError(OSError, ValueError):
+    """A data file is missing, cannot be decoded, or holds values it cannot hold.
+
+    The one error type of the readers. It is an ``OSError`` (a missing or unreadable file) and a
+    ``ValueError`` (a file whose content is wrong), so callers that catch either keep working.
+    The message always names the file; :attr:`path` holds it too when the raiser passed it.
+
+    Args:
+        message: what is wrong, with the file's path in it.
+        path: the file (optional: some errors are about a folder or a set of files).
+    """
+
+    def __init__(self, message: str, path: str | Path | None = None) -> None:
+        super().__init__(message)
+        self.path = None if path is None else Path(path)
+
+    @classmethod
+    def about(cls, path: str | Path, problem: str, hint: str | None = None) -> StereoFileError:
+        """The error ``"<problem>: <path>"``, followed by ``" (<hint>)"`` when a hint is given."""
+        message = f"{problem}: {path}" + (f" ({hint})" if hint else "")
+        return cls(message, path)
 
 
-def _require(path: Path) -> Path:
+#: The name the project's reliability issue uses for :class:`StereoFileError`.
+DataFileError = StereoFileError
+
+
+def _require(path: str | Path) -> Path:
     path = Path(path)
     if not path.is_file():
-        raise StereoFileError(f"missing file: {path}")
+        raise StereoFileError.about(path, "missing file")
     return path
+
+
+def _imread(path: Path, flags: int) -> np.ndarray | None:
+    # OpenCV raises for a few malformed files instead of returning None; both mean "undecodable".
+    try:
+        return cv2.imread(str(path), flags)
+    except cv2.error:
+        return None
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -46,9 +89,9 @@ def read_image(path: str | Path) -> np.ndarray:
     Grayscale images are replicated to three channels; an alpha channel is dropped.
     """
     path = _require(path)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = _imread(path, cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise StereoFileError(f"cannot decode image: {path}")
+        raise StereoFileError.about(path, "cannot decode image")
     scale = 65535.0 if img.dtype == np.uint16 else 255.0
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=2)
@@ -69,51 +112,155 @@ def write_image(path: str | Path, image: np.ndarray) -> None:
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
     if not cv2.imwrite(str(path), img):
-        raise StereoFileError(f"cannot write image: {path}")
+        raise StereoFileError.about(path, "cannot write image")
 
 
 _PFM_DIMS = re.compile(rb"^\s*(\d+)\s+(\d+)\s*$")
 
 
-def read_pfm(path: str | Path) -> np.ndarray:
+def _read_pfm_header(stream: io.BytesIO, path: Path) -> tuple[int, int, int, str]:
+    """Parse the three header lines; returns ``(channels, width, height, numpy byte order)``."""
+    magic = stream.readline().rstrip()
+    if magic not in (b"PF", b"Pf"):
+        raise StereoFileError.about(
+            path,
+            f"not a PFM file (header {magic[:8]!r})",
+            "a PFM starts with a line 'PF' (3 channels) or 'Pf' (1 channel)",
+        )
+    dims = stream.readline()
+    while dims.startswith(b"#"):  # comments are allowed by some writers
+        dims = stream.readline()
+    match = _PFM_DIMS.match(dims)
+    if match is None:
+        raise StereoFileError.about(
+            path, f"malformed PFM size line {dims[:32]!r}", "expected '<width> <height>'"
+        )
+    width, height = int(match.group(1)), int(match.group(2))
+    if width == 0 or height == 0:
+        raise StereoFileError.about(path, f"PFM size {width}x{height} is empty")
+    scale_line = stream.readline().strip()
+    try:
+        scale = float(scale_line)
+    except ValueError:
+        scale = float("nan")
+    if not np.isfinite(scale) or scale == 0:
+        raise StereoFileError.about(
+            path,
+            f"PFM scale {scale_line[:32]!r} is not a finite non-zero number",
+            "its sign gives the byte order: -1.0 little-endian, 1.0 big-endian",
+        )
+    return (3 if magic == b"PF" else 1), width, height, ("<" if scale < 0 else ">")
+
+
+def _check_payload_size(size: int, width: int, height: int, channels: int, path: Path) -> None:
+    """The payload must be exactly the header's image: no prefix of it, nothing after it."""
+    count = width * height * channels
+    if size < 4 * count:
+        raise StereoFileError.about(
+            path,
+            f"truncated PFM: {size // 4} values, expected {count} ({width}x{height}x{channels}; "
+            f"{size} payload bytes, {4 * count} needed)",
+            "an interrupted download or copy: fetch the file again",
+        )
+    if size > 4 * count:
+        raise StereoFileError.about(
+            path,
+            f"PFM has {size - 4 * count} bytes after its {width}x{height}x{channels} image "
+            f"({size} payload bytes, {4 * count} expected)",
+            "the header's width/height are wrong or data was appended: regenerate the file",
+        )
+
+
+def _implausible_disparities(values: np.ndarray, limit: float, tolerance: float) -> np.ndarray:
+    """Mask of the finite values that no disparity map with disparities in [0, limit] holds."""
+    finite = np.isfinite(values)
+    outside = (values < -tolerance) | (values > limit + tolerance)
+    tiny = (values != 0) & (np.abs(values) < _MIN_NONZERO_DISPARITY)
+    return finite & (outside | tiny)
+
+
+def _check_disparities(
+    raw: bytes, values: np.ndarray, limit: float, tolerance: float, endian: str, path: Path
+) -> None:
+    """Raise unless every finite value can be a disparity; say whether the byte order is wrong."""
+    bad = _implausible_disparities(values, limit, tolerance)
+    if not bad.any():
+        return
+    other = ">" if endian == "<" else "<"
+    name = {"<": "little-endian", ">": "big-endian"}
+    swapped = np.frombuffer(raw, dtype=other + "f4")
+    if not _implausible_disparities(swapped, limit, tolerance).any():
+        hint = (
+            f"the scale line says {name[endian]}, but read as {name[other]} every value is a "
+            f"plausible disparity: the scale's sign is wrong (-1.0 little-endian, 1.0 "
+            f"big-endian); rewrite the file with write_pfm"
+        )
+    else:
+        hint = (
+            f"read as {name[endian]} as the scale line says; the byte order may be wrong, or "
+            f"the file holds something other than disparities in pixels"
+        )
+    finite = int(np.isfinite(values).sum())
+    low, high = 0.0 - tolerance, limit + tolerance  # 0.0 - 0 prints as 0, not -0
+    raise StereoFileError.about(
+        path,
+        f"implausible disparities in PFM: {int(bad.sum())} of {finite} finite values (e.g. "
+        f"{float(values[bad][0]):.4g}) are outside [{low:g}, {high:g}] px or non-zero below "
+        f"{_MIN_NONZERO_DISPARITY:g}",
+        hint,
+    )
+
+
+def _disparity_limit(max_disparity: float | str, width: int) -> float:
+    """The upper limit of read_pfm's disparity check (``"width"``: the file's width)."""
+    if max_disparity == "width":
+        return float(width)
+    if isinstance(max_disparity, str) or not max_disparity >= 0:
+        raise ValueError(f"max_disparity must be >= 0, 'width' or None, got {max_disparity!r}")
+    return float(max_disparity)
+
+
+def read_pfm(
+    path: str | Path,
+    *,
+    max_disparity: float | str | None = None,
+    tolerance: float = DISPARITY_TOLERANCE,
+) -> np.ndarray:
     """Read a PFM file (``PF`` colour or ``Pf`` grayscale, either byte order).
+
+    The header must be ``PF``/``Pf``, a positive ``width height`` and a finite non-zero scale
+    (its sign is the byte order, its magnitude is ignored), and the payload exactly
+    ``width * height * channels`` float32 values.
+
+    Args:
+        path: the file.
+        max_disparity: ``None`` reads any float values. Otherwise the file must hold
+            disparities in pixels: every finite value must lie in ``[-tolerance, max_disparity
+            + tolerance]`` and be 0 or at least ``1e-10`` in magnitude, which a file read with
+            the wrong byte order fails at once. ``"width"`` takes the file's own width as the
+            limit (a disparity no larger than the image); ``inf`` and ``nan`` ("unknown") are
+            always allowed.
+        tolerance: slack of that check in pixels.
 
     Returns:
         float32 ``HxW`` (``Pf``) or ``HxWx3`` (``PF``), top row first. ``inf`` values
         (Middlebury's "unknown") are kept as they are.
+
+    Raises:
+        StereoFileError: the file is missing, malformed, or fails the disparity check.
     """
     path = _require(path)
-    with open(path, "rb") as f:
-        header = f.readline().rstrip()
-        if header == b"PF":
-            channels = 3
-        elif header == b"Pf":
-            channels = 1
-        else:
-            raise StereoFileError(f"not a PFM file (header {header[:8]!r}): {path}")
-        dims = f.readline()
-        while dims.startswith(b"#"):  # comments are allowed by some writers
-            dims = f.readline()
-        match = _PFM_DIMS.match(dims)
-        if match is None:
-            raise StereoFileError(f"malformed PFM size line {dims[:32]!r}: {path}")
-        width, height = int(match.group(1)), int(match.group(2))
-        try:
-            scale = float(f.readline().strip())
-        except ValueError as err:
-            raise StereoFileError(f"malformed PFM scale line: {path}") from err
-        endian = "<" if scale < 0 else ">"
-        raw = f.read()
-        # A download cut at an odd byte must still give the "truncated" error, not numpy's.
-        data = np.frombuffer(raw[: len(raw) - len(raw) % 4], dtype=endian + "f4")
-    expected = width * height * channels
-    if data.size < expected:
-        raise StereoFileError(
-            f"truncated PFM: {data.size} values, expected {expected} ({width}x{height}x{channels}): {path}"
-        )
+    stream = io.BytesIO(path.read_bytes())
+    channels, width, height, endian = _read_pfm_header(stream, path)
+    raw = stream.read()
+    _check_payload_size(len(raw), width, height, channels, path)
+    values = np.frombuffer(raw, dtype=endian + "f4")
+    if max_disparity is not None:
+        limit = _disparity_limit(max_disparity, width)
+        _check_disparities(raw, values, limit, tolerance, endian, path)
     shape = (height, width, 3) if channels == 3 else (height, width)
     # PFM stores the bottom row first.
-    return np.ascontiguousarray(np.flipud(data[:expected].reshape(shape))).astype(np.float32)
+    return np.ascontiguousarray(np.flipud(values.reshape(shape))).astype(np.float32)
 
 
 def write_pfm(path: str | Path, array: np.ndarray, little_endian: bool = True) -> None:
@@ -140,15 +287,28 @@ def write_pfm(path: str | Path, array: np.ndarray, little_endian: bool = True) -
 def read_kitti_disparity(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read a KITTI 2012/2015 disparity PNG (uint16, ``d * 256``, 0 = no ground truth).
 
+    The file is decoded as stored (no grayscale or depth conversion) and must be one channel of
+    16 bits: an RGB or 8-bit file has lost the disparities and is refused.
+
     Returns:
         ``(disp, valid)``: float32 ``HxW`` disparity in pixels and bool ``HxW`` mask.
+
+    Raises:
+        StereoFileError: the file is missing, undecodable, or not single-channel 16-bit.
     """
     path = _require(path)
-    raw = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH)
+    raw = _imread(path, cv2.IMREAD_UNCHANGED)
     if raw is None:
-        raise StereoFileError(f"cannot decode KITTI disparity PNG: {path}")
-    if raw.dtype != np.uint16:
-        raise StereoFileError(f"KITTI disparity must be a 16-bit PNG, got {raw.dtype}: {path}")
+        raise StereoFileError.about(path, "cannot decode KITTI disparity PNG")
+    channels = 1 if raw.ndim == 2 else raw.shape[2]
+    if raw.dtype != np.uint16 or channels != 1:
+        raise StereoFileError.about(
+            path,
+            f"KITTI disparity must be a 16-bit PNG with 1 channel, got {raw.dtype} with "
+            f"{channels} channel{'s' if channels > 1 else ''}",
+            "a disparity saved as an 8-bit or colour image has lost its values: use the "
+            "benchmark's disp_occ/disp_noc files or write_kitti_disparity",
+        )
     disp = raw.astype(np.float32) / 256.0
     return disp, raw > 0
 
@@ -164,7 +324,7 @@ def write_kitti_disparity(path: str | Path, disp: np.ndarray) -> None:
     d = np.where(np.isfinite(d) & (d > 0), d, 0.0)
     raw = np.clip(np.round(d * 256.0), 0, 65535).astype(np.uint16)
     if not cv2.imwrite(str(path), raw):
-        raise StereoFileError(f"cannot write KITTI disparity PNG: {path}")
+        raise StereoFileError.about(path, "cannot write KITTI disparity PNG")
 
 
 def read_mask_png(path: str | Path, threshold: int = 255) -> np.ndarray:
@@ -173,7 +333,7 @@ def read_mask_png(path: str | Path, threshold: int = 255) -> np.ndarray:
     Middlebury's ``mask0nocc.png`` is 255 for non-occluded, 128 for occluded, 0 for unknown.
     """
     path = _require(path)
-    raw = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    raw = _imread(path, cv2.IMREAD_GRAYSCALE)
     if raw is None:
-        raise StereoFileError(f"cannot decode mask PNG: {path}")
+        raise StereoFileError.about(path, "cannot decode mask PNG")
     return raw >= threshold

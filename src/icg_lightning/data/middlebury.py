@@ -18,11 +18,18 @@ and a warning is logged.
 ``valid`` = finite and > 0 (and ``< max_disp_valid`` when set); ``noc_valid`` = ``valid`` and
 ``mask0nocc == 255``. ``disp1GT.pfm`` becomes ``disp_right`` only when every scene of the split
 has it (the contract wants an optional key in all samples or none).
+
+Files are checked as they are read, and a bad one raises :class:`StereoFileError` naming it:
+``calib.txt`` must follow :func:`read_middlebury_calib`'s rules, and the disparities must be
+single-channel PFMs of the image's size whose finite values lie in ``[0, ndisp]`` (Middlebury's
+bound on every disparity of the scene, with :data:`~icg_lightning.data.io.DISPARITY_TOLERANCE`
+of slack), which a PFM read with the wrong byte order never does.
 """
 
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -32,36 +39,156 @@ from torch.utils.data import Dataset
 
 from icg_lightning.data.io import StereoFileError, read_image, read_mask_png, read_pfm
 
-__all__ = ["MiddleburyDataset", "read_middlebury_calib"]
+__all__ = ["MiddleburyDataset", "read_middlebury_calib", "CALIB_REQUIRED"]
 
 log = logging.getLogger(__name__)
 
 REQUIRED_FILES = ("im0.png", "im1.png", "disp0GT.pfm", "mask0nocc.png", "calib.txt")
 
+#: Keys every Middlebury 2014 ``calib.txt`` has (``dyavg``/``dymax`` are optional): one missing
+#: means a truncated or hand-edited file.
+CALIB_REQUIRED = (
+    "cam0", "cam1", "doffs", "baseline", "width", "height", "ndisp", "isint", "vmin", "vmax"
+)  # fmt: skip
+# Plain decimal numbers only: float() would also take "nan", "inf" and "1_0".
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+
+
+class _CalibValueError(ValueError):
+    """A value that breaks its key's rule; the caller adds the file and the line."""
+
+
+def _number(value: str, rule: str = "a plain finite number") -> float:
+    number = float(value) if _NUMBER.fullmatch(value) else float("nan")
+    if not np.isfinite(number):
+        raise _CalibValueError(f"must be {rule}, got {value!r}")
+    return number
+
+
+def _integer(value: str, low: int, high: int | None = None) -> int:
+    rule = f"an integer >= {low}" if high is None else f"an integer in [{low}, {high}]"
+    number = _number(value, rule)
+    if not number.is_integer() or number < low or (high is not None and number > high):
+        raise _CalibValueError(f"must be {rule}, got {value!r}")
+    return int(number)
+
+
+def _positive(value: str) -> float:
+    number = _number(value, "a number > 0")
+    if number <= 0:
+        raise _CalibValueError(f"must be a number > 0, got {value!r}")
+    return number
+
+
+def _camera_matrix(value: str) -> str:
+    """Check ``[fx 0 cx; 0 fy cy; 0 0 1]``; the raw string is what the reader returns."""
+    rule = "a camera matrix [fx 0 cx; 0 fy cy; 0 0 1] with fx, fy > 0"
+    rows = [row.split() for row in value.removeprefix("[").removesuffix("]").split(";")]
+    shaped = value.startswith("[") and value.endswith("]") and len(rows) == 3
+    if not shaped or any(len(row) != 3 for row in rows):
+        raise _CalibValueError(f"must be {rule}, got {value!r}")
+    matrix = [[_number(n, rule) for n in row] for row in rows]
+    if matrix[2] != [0, 0, 1] or matrix[0][0] <= 0 or matrix[1][1] <= 0:
+        raise _CalibValueError(f"must be {rule}, got {value!r}")
+    return value
+
+
+# The rule of each key of the Middlebury 2014 format; any other key is refused, so a renamed
+# or misspelt key is an error and not a silently missing value.
+_CALIB_RULES = {
+    "cam0": _camera_matrix,
+    "cam1": _camera_matrix,
+    "doffs": _number,
+    "baseline": _positive,
+    "width": lambda v: _integer(v, 1),
+    "height": lambda v: _integer(v, 1),
+    "ndisp": lambda v: _integer(v, 1),
+    "isint": lambda v: _integer(v, 0, 1),
+    "vmin": _number,
+    "vmax": _number,
+    "dyavg": _number,
+    "dymax": _number,
+}
+
+
+def _calib_value(key: str, value: str) -> float | str:
+    parsed = _CALIB_RULES[key](value)
+    # As before: numbers that are integral come back as int (``isint == 0``, ``width == 718``).
+    return int(parsed) if isinstance(parsed, float) and parsed.is_integer() else parsed
+
+
+def _calib_lines(path: Path) -> list[tuple[int, str]]:
+    """The file's non-blank lines with their numbers; refuse what is not ASCII text."""
+    try:
+        text = path.read_bytes().decode("ascii")
+    except UnicodeDecodeError as err:
+        raise StereoFileError.about(
+            path, f"calib.txt is not ASCII text (byte {err.start})", "fetch the scene again"
+        ) from None
+    return [(n, line.strip()) for n, line in enumerate(text.splitlines(), 1) if line.strip()]
+
+
+def _check_calib(calib: dict[str, float | str], path: Path) -> None:
+    """Keys that must be there and bounds between them."""
+    missing = [key for key in CALIB_REQUIRED if key not in calib]
+    if missing:
+        raise StereoFileError.about(
+            path,
+            f"calib.txt lacks {', '.join(missing)}",
+            f"a Middlebury 2014 calib.txt has the keys {', '.join(CALIB_REQUIRED)}: "
+            "the file is truncated or edited, fetch the scene again",
+        )
+    if not 0 <= calib["vmin"] <= calib["vmax"] <= calib["ndisp"]:
+        raise StereoFileError.about(
+            path,
+            f"calib.txt has vmin={calib['vmin']}, vmax={calib['vmax']}, ndisp={calib['ndisp']}; "
+            "Middlebury has 0 <= vmin <= vmax <= ndisp",
+            "fetch the scene again",
+        )
+
 
 def read_middlebury_calib(path: str | Path) -> dict[str, float | str]:
     """Parse a Middlebury ``calib.txt`` (``key=value`` lines, spaces allowed around both).
 
+    Every line must be ``key=value``; blank lines are skipped. The keys of
+    :data:`CALIB_REQUIRED` must all be there, once each: ``width``, ``height``, ``ndisp`` are
+    integers >= 1, ``isint`` is 0 or 1, ``baseline`` > 0, ``doffs``/``vmin``/``vmax``/``dyavg``/
+    ``dymax`` plain finite numbers with ``0 <= vmin <= vmax <= ndisp``, ``cam0``/``cam1`` are
+    camera matrices ``[fx 0 cx; 0 fy cy; 0 0 1]``. Any other key is refused (a misspelt key
+    would otherwise be a silently missing value).
+
     Returns:
         Numbers as float (``width``, ``height``, ``ndisp``, ``vmin``, ... as int when integral);
         the ``cam0``/``cam1`` matrices as their raw ``[...]`` strings.
+
+    Raises:
+        StereoFileError: the file is missing or breaks a rule above; the message names the
+            file, the line and the rule.
     """
     path = Path(path)
     if not path.is_file():
-        raise StereoFileError(f"missing file: {path}")
+        raise StereoFileError.about(path, "missing file")
     calib: dict[str, float | str] = {}
-    for line in path.read_text().splitlines():
-        if "=" not in line:
-            continue
-        key, value = (part.strip() for part in line.split("=", 1))
+    for number, line in _calib_lines(path):
+        where = f"calib.txt line {number} {line[:60]!r}"
+        key, sep, value = (part.strip() for part in line.partition("="))
+        if not sep:
+            raise StereoFileError.about(path, f"{where} has no '='", "lines are key=value")
+        if key in calib:
+            raise StereoFileError.about(path, f"{where} repeats the key {key!r}")
+        if key not in _CALIB_RULES:
+            raise StereoFileError.about(
+                path,
+                f"{where} has the unknown key {key!r}",
+                f"Middlebury 2014 keys are {', '.join(_CALIB_RULES)}",
+            )
+        if not value:
+            raise StereoFileError.about(path, f"{where} has no value for {key}")
         try:
-            number = float(value)
-        except ValueError:
-            calib[key] = value
-        else:
-            calib[key] = int(number) if number.is_integer() else number
-    if "ndisp" not in calib:
-        raise StereoFileError(f"calib.txt has no ndisp entry: {path}")
+            calib[key] = _calib_value(key, value)
+        except _CalibValueError as err:
+            raise StereoFileError.about(path, f"{where}: {key} {err}") from None
+    _check_calib(calib, path)
     return calib
 
 
@@ -139,23 +266,37 @@ class MiddleburyDataset(Dataset):
             ndisp = int(round(ndisp * width / calib_width))
         return ndisp
 
+    def _disparity(self, folder: Path, name: str, ndisp: int, size: tuple[int, int]) -> np.ndarray:
+        """One view's ground truth: one channel, the image's size, values in [0, ndisp]."""
+        path = folder / name
+        # Middlebury's ndisp bounds every disparity of the scene; a file outside it was written
+        # with the wrong byte order or is not this scene's ground truth.
+        disp = read_pfm(path, max_disparity=ndisp)
+        if disp.ndim != 2:
+            raise StereoFileError.about(
+                path, f"Middlebury {folder.name}: disparity PFM must be one channel (Pf), is PF"
+            )
+        if disp.shape != size:
+            raise StereoFileError.about(
+                path, f"Middlebury {folder.name}: {name} is {disp.shape}, im0.png is {size}"
+            )
+        return disp
+
     def __getitem__(self, index: int) -> dict:
         scene = self.scenes[index]
         folder = self.folder / scene
         left, right = read_image(folder / "im0.png"), read_image(folder / "im1.png")
-        disp = read_pfm(folder / "disp0GT.pfm")
         mask = read_mask_png(folder / "mask0nocc.png", threshold=255)
         height, width = left.shape[:2]
-        for name, array in (("im1.png", right), ("disp0GT.pfm", disp), ("mask0nocc.png", mask)):
+        for name, array in (("im1.png", right), ("mask0nocc.png", mask)):
             if array.shape[:2] != (height, width):
-                raise StereoFileError(
+                raise StereoFileError.about(
+                    folder / name,
                     f"Middlebury {scene}: {name} is {array.shape[:2]}, im0.png is "
-                    f"{(height, width)}: {folder / name}"
+                    f"{(height, width)}",
                 )
-        if disp.ndim != 2:
-            raise StereoFileError(
-                f"Middlebury {scene}: disparity PFM must be one channel: {folder}"
-            )
+        ndisp = self._ndisp(read_middlebury_calib(folder / "calib.txt"), width, folder)
+        disp = self._disparity(folder, "disp0GT.pfm", ndisp, (height, width))
         valid = np.isfinite(disp) & (disp > 0)
         if self.max_disp_valid is not None:
             valid &= disp < self.max_disp_valid
@@ -169,11 +310,11 @@ class MiddleburyDataset(Dataset):
                 "dataset": self.name,
                 "id": scene,
                 "size": torch.tensor([height, width], dtype=torch.long),
-                "ndisp": self._ndisp(read_middlebury_calib(folder / "calib.txt"), width, folder),
+                "ndisp": ndisp,
             },
         }
         if self.with_right:
-            disp_r = read_pfm(folder / "disp1GT.pfm")
+            disp_r = self._disparity(folder, "disp1GT.pfm", ndisp, (height, width))
             disp_r = np.where(np.isfinite(disp_r) & (disp_r > 0), disp_r, 0.0)
             sample["disp_right"] = torch.from_numpy(disp_r.astype(np.float32))[None]
         return self.transform(sample) if self.transform is not None else sample

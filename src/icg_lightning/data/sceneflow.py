@@ -87,7 +87,9 @@ class SceneFlowDataset(Dataset):
     Raises:
         FileNotFoundError: no expected layout under ``root`` (the message lists what was looked
             for where).
-        StereoFileError: a left image without its right image or disparity (names the file).
+        StereoFileError: a left image without its right image or disparity (names the file),
+            or, when a sample is read, a disparity PFM with values outside ``[0, width]``
+            (beyond ``read_pfm``'s tolerance), e.g. one with the wrong byte order.
     """
 
     def __init__(
@@ -195,5 +197,7 @@ class SceneFlowDataset(Dataset):
 
     @staticmethod
     def _read_disp(path: Path) -> np.ndarray:
-        disp = read_pfm(path)
+        # No disparity exceeds the image width: values that do, or that are negative, mean a
+        # wrong byte order or a file that is not a disparity map (read_pfm names it).
+        disp = read_pfm(path, max_disparity="width")
         return disp[..., 0] if disp.ndim == 3 else disp  # a few writers store PF with d in R
