@@ -92,6 +92,41 @@ def test_optim_options(tmp_path, name):
     assert cfg.optim.interval in ("epoch", "step")
 
 
+def test_one_learning_rate_drives_optimizer_and_one_cycle(tmp_path):
+    import functools
+
+    from icg_lightning.module import StereoLitModule
+
+    cfg = compose_config("train", ["optim.lr=1e-5"], tmp_path)
+    assert cfg.optim.optimizer.lr == cfg.optim.scheduler.max_lr == 1e-5
+    params = [torch.nn.Parameter(torch.zeros(2))]
+    optimizer = hydra.utils.instantiate(cfg.optim.optimizer)(params=params)
+    hydra.utils.instantiate(cfg.optim.scheduler)(optimizer, total_steps=100)
+    assert optimizer.param_groups[0]["lr"] == pytest.approx(1e-5 / 25)  # one-cycle's start
+
+    def module(lr, max_lr):
+        return StereoLitModule(
+            torch.nn.Linear(2, 2),
+            optimizer=functools.partial(torch.optim.Adam, lr=lr),
+            scheduler=functools.partial(
+                torch.optim.lr_scheduler.OneCycleLR, max_lr=max_lr, total_steps=10
+            ),
+            scheduler_interval="step",
+        )
+
+    assert module(1e-3, 1e-3).configure_optimizers()["optimizer"].param_groups[0]["lr"] > 0
+    with pytest.raises(ValueError, match=r"max_lr=0.001 disagrees with optim.optimizer.lr=1e-05"):
+        module(1e-5, 1e-3).configure_optimizers()
+    with pytest.raises(ValueError, match=r"must be > 0, got 0.0 \(optim.lr\)"):
+        module(0.0, 0.0).configure_optimizers()
+    with pytest.raises(
+        ValueError, match="max_lr=-0.001 disagrees"
+    ):  # a negative peak no longer trains
+        module(1e-3, -1e-3).configure_optimizers()
+    with pytest.raises(ValueError, match="Invalid learning rate"):  # torch refuses a negative lr
+        module(-1e-3, -1e-3).configure_optimizers()
+
+
 def test_paper_recipes(tmp_path):
     gwc = compose_config("train", ["optim=gwcnet"], tmp_path).optim
     assert gwc.optimizer.lr == 1e-3 and list(gwc.scheduler.milestones) == [20, 32, 40, 48, 56]

@@ -305,7 +305,8 @@ def test_configs_instantiate():
     assert (net.max_disp, net.train_iters, net.valid_iters) == (96, 4, 8)
     default = OmegaConf.load(conf / "model" / "igev_stereo.yaml")
     assert default.max_disp == 192 and list(default.hidden_dims) == [128, 128, 128]
-    optim = OmegaConf.load(conf / "optim" / "igev.yaml")
+    # the group's file as Hydra places it (its values interpolate ${optim.lr})
+    optim = OmegaConf.create({"optim": OmegaConf.load(conf / "optim" / "igev.yaml")}).optim
     assert (optim.interval, optim.gradient_clip_val) == ("step", 1.0)
     opt = instantiate(optim.optimizer)(net.parameters())
     assert isinstance(opt, torch.optim.AdamW)

@@ -1,15 +1,16 @@
 # The embedded default's short CPU schedule: Adam lr 1e-3, one-cycle over the whole run
 # (total_steps is filled in from the trainer), so a run of a few thousand steps still ends at
 # a low learning rate. Not a paper recipe: see optim/gwcnet.yaml and optim/igev.yaml for those.
+lr: 1.0e-3 # the one learning rate: the optimizer's, and the one-cycle peak where there is one
 optimizer:
   _target_: torch.optim.Adam
   _partial_: true
-  lr: 1.0e-3
+  lr: ${optim.lr}
   betas: [0.9, 0.999]
 scheduler:
   _target_: torch.optim.lr_scheduler.OneCycleLR
   _partial_: true
-  max_lr: 1.0e-3
+  max_lr: ${optim.lr}
   pct_start: 0.05
   anneal_strategy: cos
   cycle_momentum: false

@@ -305,10 +305,22 @@ class StereoLitModule(pl.LightningModule):
             raise ValueError("no optimizer configured (cfg.optim.optimizer)")
         # The teacher is not registered, so parameters() is the network plus the ICG heads.
         optimizer = self.optimizer_factory(params=[p for p in self.parameters() if p.requires_grad])
+        lr = optimizer.param_groups[0]["lr"]
+        if not lr > 0:
+            raise ValueError(f"the learning rate must be > 0, got {lr} (optim.lr)")
         if self.scheduler_factory is None:
             return optimizer
         factory = self.scheduler_factory
         keywords = getattr(factory, "keywords", {})
+        if getattr(factory, "func", None) is torch.optim.lr_scheduler.OneCycleLR:
+            # OneCycleLR overwrites the optimizer's lr with its own schedule: two values would
+            # mean one of them is silently ignored, so they must be one.
+            peak = keywords.get("max_lr", lr)
+            if peak != lr:
+                raise ValueError(
+                    f"optim.scheduler.max_lr={peak} disagrees with optim.optimizer.lr={lr}: the "
+                    f"one-cycle peak is the learning rate; set optim.lr instead of either"
+                )
         if getattr(factory, "func", None) is torch.optim.lr_scheduler.OneCycleLR and not (
             "total_steps" in keywords or "epochs" in keywords
         ):
