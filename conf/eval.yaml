@@ -3,6 +3,10 @@
 # Runs the bare network (no teacher, no ICG heads) on each benchmark's test loader, prints a
 # metrics table and writes it as JSON and Markdown into the run folder. The network's
 # architecture is read from the checkpoint unless `model=` is given.
+#
+# Several processes: trainer=ddp (on the CPU, with gloo: trainer=ddp trainer.accelerator=cpu
+# trainer.devices=2 trainer.precision=32-true), or trainer.devices=N alone. Each sample counts
+# once, so the figures equal a single process's; rank 0 prints and writes them.
 defaults:
   - _self_
   - data: synthetic

@@ -40,9 +40,7 @@ def median_ratios(metrics_csv: str | Path, first: int = 30, last: int = 100) -> 
     for column in rows[0]:
         if not column.startswith("train/grad_ratio_"):
             continue
-        values = [
-            float(r[column]) for r in rows if r[column] and first <= int(r["step"]) < last
-        ]
+        values = [float(r[column]) for r in rows if r[column] and first <= int(r["step"]) < last]
         if values:
             out[column.removeprefix("train/grad_ratio_")] = float(np.median(values))
     return out

@@ -43,6 +43,17 @@ test_dataset:
   year: 2015
   split: all # every training pair, unpadded and uncropped (the module pads to a multiple)
 
+# Bad files. verify (true|false|auto): at set-up, open every file once and check its header
+# (PNG signature/size/end, PFM header against the file's length, KITTI disparities 16-bit gray)
+# and report ALL bad files in one error; auto = datasets with fewer than 10,000 files.
+# (auto: on here, under 800 files per split)
+# Missing files are reported at set-up whatever verify says.
+verify: auto
+# on_error (raise|skip): a file that fails when a TRAINING sample is drawn stops training
+# (raise) or is replaced by the next sample (skip: a warning names the file, the count is logged
+# after each epoch). Validation and test always raise: metrics over a changed set would lie.
+on_error: raise
+
 batch_size: 16
 eval_batch_size: 1
 num_workers: 4

@@ -21,7 +21,7 @@ import torch
 from omegaconf import DictConfig
 
 from icg_lightning.module import StereoLitModule
-from icg_lightning.utils import flush_denormals
+from icg_lightning.utils import entry_point, flush_denormals
 
 log = logging.getLogger(__name__)
 
@@ -110,6 +110,7 @@ def run_bench(cfg: DictConfig) -> dict[str, float]:
 
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="bench")
+@entry_point
 def main(cfg: DictConfig) -> None:
     results = run_bench(cfg)
     header = f"{cfg.model._target_.rsplit('.', 1)[-1]} {cfg.batch_size}x{cfg.height}x{cfg.width} {cfg.device} {cfg.precision} threads={torch.get_num_threads()}"

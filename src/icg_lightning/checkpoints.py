@@ -18,16 +18,34 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
-__all__ = ["load_checkpoint", "network_state_dict", "build_network"]
+__all__ = ["CheckpointError", "load_checkpoint", "network_state_dict", "build_network"]
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, unreadable, or not one of this project's. Names the file."""
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read a training checkpoint or an exported network file (CPU tensors).
+
+    Raises:
+        CheckpointError: the file is missing, cannot be unpickled (truncated, corrupt, not a
+            torch file), or holds no ``state_dict``; the message names the file.
+    """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # noqa: BLE001 - torch raises many types for a corrupt file
+        raise CheckpointError(
+            f"cannot read checkpoint {path}: {type(error).__name__}: {error} (the file is "
+            f"truncated or corrupt: use another checkpoint, e.g. the run's last.ckpt)"
+        ) from error
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
-        raise ValueError(f"{path} is neither a training checkpoint nor an exported network file")
+        raise CheckpointError(
+            f"{path} is neither a training checkpoint nor an exported network file"
+        )
     return ckpt
 
 
@@ -50,5 +68,12 @@ def build_network(ckpt: dict[str, Any], model_cfg: DictConfig | dict | None = No
     net = hydra.utils.instantiate(
         OmegaConf.create(model_cfg) if isinstance(model_cfg, dict) else model_cfg
     )
-    net.load_state_dict(network_state_dict(ckpt), strict=True)
+    try:
+        net.load_state_dict(network_state_dict(ckpt), strict=True)
+    except RuntimeError as error:
+        first = str(error).strip().splitlines()[0]
+        raise CheckpointError(
+            f"the checkpoint's weights do not fit {type(net).__name__}: {first} (a checkpoint of "
+            f"another model? give its architecture with model=NAME)"
+        ) from error
     return net.eval()

@@ -5,6 +5,10 @@
 
 Only ``net`` runs (no teacher, no ICG heads): exactly the baseline's inference cost. Prints the
 metrics table and writes ``results.json`` and ``results.md`` into the run folder.
+
+Several processes (``trainer=ddp``, or ``trainer.devices=2 trainer.strategy=ddp``) split each
+benchmark between them and give the single-process figures (each sample is counted once, see
+:class:`~icg_lightning.metrics.DisparityMetrics`); only rank 0 prints and writes the results.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from typing import Any
 
 import hydra
 import lightning.pytorch as pl
+from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig
 
 from icg_lightning.checkpoints import build_network, load_checkpoint
@@ -21,6 +26,7 @@ from icg_lightning.module import StereoLitModule
 from icg_lightning.utils import (
     benchmark_config,
     data_option_name,
+    entry_point,
     eval_trainer_kwargs,
     evaluate_benchmark,
     flush_denormals,
@@ -46,8 +52,13 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
     results: dict[str, dict[str, float]] = {}
     for name in names:
         data_cfg = cfg.data if name is None else benchmark_config(cfg, name)
-        metrics, _ = evaluate_benchmark(module, data_cfg, eval_trainer_kwargs(cfg))
+        metrics, _ = evaluate_benchmark(
+            module, data_cfg, eval_trainer_kwargs(cfg, distributed=True)
+        )
         results[name or data_option_name()] = metrics
+    if rank_zero_only.rank != 0:
+        # under DDP every rank runs this function and holds the same (gathered) figures
+        return results
     write_results(results, cfg.paths.output_dir)
     for name, r in results.items():
         cells = ", ".join(f"{k} {v:.3f}" for k, v in sorted(r.items()))
@@ -56,6 +67,7 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
 
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="eval")
+@entry_point
 def main(cfg: DictConfig) -> Any:
     evaluate(cfg)
 

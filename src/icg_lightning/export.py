@@ -16,6 +16,7 @@ import torch
 from omegaconf import DictConfig
 
 from icg_lightning.checkpoints import build_network, load_checkpoint
+from icg_lightning.utils import entry_point
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +36,7 @@ def export_network(ckpt_path: str | Path, output: str | Path) -> Path:
 
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="export")
+@entry_point
 def main(cfg: DictConfig) -> None:
     export_network(cfg.ckpt_path, cfg.output)
 

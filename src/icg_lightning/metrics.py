@@ -13,9 +13,12 @@ dataset weighted equally) is available through ``reduction="pooled"``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch import Tensor
 from torchmetrics import Metric
+from torchmetrics.utilities import dim_zero_cat
 
 __all__ = ["METRIC_NAMES", "disparity_metrics", "per_image_metrics", "DisparityMetrics"]
 
@@ -116,10 +119,28 @@ def disparity_metrics(
 
 
 class DisparityMetrics(Metric):
-    """Accumulates :func:`disparity_metrics` over a dataset, synchronised across DDP ranks.
+    """Accumulates :func:`disparity_metrics` over a dataset, exact across DDP ranks.
 
     ``compute()`` returns the per-image mean (``reduction="per_image"``) or the pooled value.
-    Per-image values are kept as running sums of per-image ratios, so memory stays constant.
+
+    Exact distributed evaluation: under DDP, Lightning's ``DistributedSampler`` pads the eval
+    set so that every rank gets the same number of batches, by repeating the first samples
+    (5 samples on 2 ranks: rank 0 reads 0, 2, 4 and rank 1 reads 1, 3, 0). Summing the ranks'
+    totals would count sample 0 twice. The metric therefore keeps one row per image (its
+    per-image sums, its pixel count and its dataset ``index``); ``compute()`` gathers the rows of
+    all ranks and keeps each index once, so the figures equal the single-process ones (the
+    module reads each batch's indices from the loader's batch sampler, see
+    :func:`icg_lightning.module.loader_batch_indices`). Keeping
+    the padding (rather than a non-padding sampler) leaves every rank with the same number of
+    batches, so nothing else in the eval loop (DDP's forward, logging) has to cope with ranks
+    that finish early, and it needs no change to the loaders. The cost is memory linear in the
+    dataset: 7 numbers per image (250 kB for SceneFlow's 4370 test pairs).
+
+    Rows updated without an ``index`` (``index=None``, or a negative index) are never merged:
+    a single process gives the same figures either way.
+
+    Each rank must call ``update`` at least once before ``compute`` (the padding sampler
+    guarantees it: every rank gets at least one sample).
     """
 
     full_state_update = False
@@ -130,40 +151,62 @@ class DisparityMetrics(Metric):
             raise ValueError(f"reduction must be 'per_image' or 'pooled', got {reduction!r}")
         self.max_disp = max_disp
         self.reduction = reduction
+        # One entry per image; "cat" gathers every rank's rows at compute time.
         for name in METRIC_NAMES:
-            self.add_state(
-                f"ratio_{name}",
-                default=torch.tensor(0.0, dtype=torch.float64),
-                dist_reduce_fx="sum",
-            )
-            self.add_state(
-                f"sum_{name}", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum"
-            )
-        self.add_state(
-            "images", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum"
-        )
-        self.add_state(
-            "pixels", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum"
-        )
+            self.add_state(f"sum_{name}", default=[], dist_reduce_fx="cat")
+        self.add_state("pixels", default=[], dist_reduce_fx="cat")
+        self.add_state("index", default=[], dist_reduce_fx="cat")
 
-    def update(self, pred: Tensor, gt: Tensor, valid: Tensor) -> None:
+    def update(
+        self, pred: Tensor, gt: Tensor, valid: Tensor, index: Tensor | Sequence[int] | None = None
+    ) -> None:
+        """Add a batch.
+
+        Args:
+            pred, gt, valid: as :func:`disparity_metrics` (``B`` images).
+            index: ``[B]`` dataset position of each image; an image seen again under the same
+                index (on any rank) is counted once. ``None``: never merged.
+        """
         sums, counts = per_image_metrics(pred, gt, valid, self.max_disp)
-        keep = counts > 0
+        if index is None:
+            index = torch.full(counts.shape, -1, dtype=torch.long, device=counts.device)
+        index = torch.as_tensor(index, dtype=torch.long, device=counts.device).reshape(-1)
+        if index.shape != counts.shape:
+            raise ValueError(
+                f"index: expected one entry per image ({counts.numel()}), got {index.numel()}"
+            )
         for name, s in sums.items():
-            state = f"ratio_{name}"
-            setattr(self, state, getattr(self, state) + (s[keep] / counts[keep]).double().sum())
-            state = f"sum_{name}"
-            setattr(self, state, getattr(self, state) + s.double().sum())
-        self.images += keep.double().sum()
-        self.pixels += counts.double().sum()
+            getattr(self, f"sum_{name}").append(s.double())
+        self.pixels.append(counts.double())
+        self.index.append(index)
+
+    def _rows(self) -> tuple[dict[str, Tensor], Tensor]:
+        """The per-image sums and pixel counts, ``[N]`` each, one row per distinct index."""
+        index = dim_zero_cat(self.index)
+        sums = {name: dim_zero_cat(getattr(self, f"sum_{name}")) for name in METRIC_NAMES}
+        pixels = dim_zero_cat(self.pixels)
+        # First occurrence of each index: a stable sort puts the copies of an image side by
+        # side; rows without an index (negative) are all kept.
+        order = torch.argsort(index, stable=True)
+        ordered = index[order]
+        first = torch.ones_like(ordered, dtype=torch.bool)
+        first[1:] = ordered[1:] != ordered[:-1]
+        keep = torch.zeros_like(first)
+        keep[order] = first | (ordered < 0)
+        return {name: s[keep] for name, s in sums.items()}, pixels[keep]
 
     def compute(self) -> dict[str, Tensor]:
+        if len(self.index) == 0:  # no update: nothing evaluated
+            nan = torch.tensor(float("nan"), device=self.device)
+            return {name: nan.clone() for name in METRIC_NAMES}
+        sums, pixels = self._rows()
+        evaluated = pixels > 0  # images without an evaluable pixel are skipped
         out = {}
         for name in METRIC_NAMES:
             scale = 1.0 if name == "epe" else 100.0
             if self.reduction == "per_image":
-                value = getattr(self, f"ratio_{name}") / self.images
+                value = (sums[name][evaluated] / pixels[evaluated]).sum() / evaluated.sum()
             else:
-                value = getattr(self, f"sum_{name}") / self.pixels
+                value = sums[name].sum() / pixels.sum()
             out[name] = (value * scale).float()
         return out

@@ -8,7 +8,10 @@ This module only decides what runs when:
   it, the teacher runs on the same (augmented) pair and the ICG heads read the unary features;
   ``L_total = L_disp + sum_k lambda_k L_k`` (paper eq. 4);
 * validation / test / predict: ``net`` alone on replicate-padded inputs, so inference costs
-  exactly what the baseline costs.
+  exactly what the baseline costs. Under DDP the metrics count each sample once: the samples
+  the distributed sampler repeats to pad the ranks are dropped by dataset index
+  (:meth:`_sample_index`, :class:`~icg_lightning.metrics.DisparityMetrics`), so several
+  processes give the single-process figures.
 
 The teacher is frozen and deliberately *not* a registered submodule: it is never in the
 optimizer, never in ``state_dict()`` (so not in checkpoints), and not wrapped by DDP. It is moved
@@ -19,12 +22,13 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import lightning.pytorch as pl
 import torch
 from torch import Tensor, nn
+from torch.utils.data import IterableDataset
 
 from icg_lightning.metrics import DisparityMetrics
 from icg_lightning.models import unary_features
@@ -33,7 +37,28 @@ from icg_lightning.viz import disparity_image, error_image
 
 log = logging.getLogger(__name__)
 
-__all__ = ["StereoLitModule"]
+__all__ = ["StereoLitModule", "loader_batch_indices"]
+
+
+def loader_batch_indices(loader: Any) -> list[list[int]] | None:
+    """The dataset indices of the batches a loader yields, in order; ``None`` when unknown.
+
+    Read from the loader's batch sampler, the object that decides which samples each batch
+    holds (under DDP: Lightning's ``DistributedSampler`` for this rank, padding included). The
+    eval samplers are deterministic (no shuffling; a shuffled ``DistributedSampler`` draws
+    from ``seed + epoch``), so replaying the batch sampler gives the loader's batches. Unknown:
+    no batch sampler (``batch_size=None``) or an iterable dataset.
+
+    Args:
+        loader: a ``torch.utils.data.DataLoader`` (anything else: ``None``).
+
+    Returns:
+        ``batches[i]`` is the list of dataset indices of batch ``i``.
+    """
+    batch_sampler = getattr(loader, "batch_sampler", None)
+    if batch_sampler is None or isinstance(getattr(loader, "dataset", None), IterableDataset):
+        return None
+    return [[int(i) for i in batch] for batch in batch_sampler]
 
 
 class StereoLitModule(pl.LightningModule):
@@ -111,6 +136,8 @@ class StereoLitModule(pl.LightningModule):
         # one metric per eval loader (and per pixel subset at test), created on first use
         self.val_metrics = nn.ModuleDict()
         self.test_metrics = nn.ModuleDict()
+        # (stage, dataloader_idx) -> loader_batch_indices(loader), filled once per eval epoch
+        self._eval_batches: dict[tuple[str, int], list[list[int]] | None] = {}
 
     # ------------------------------------------------------------------ teacher
     @property
@@ -238,12 +265,68 @@ class StereoLitModule(pl.LightningModule):
             store[key] = DisparityMetrics(max_disp=self.eval_max_disp).to(self.device)
         return store[key]
 
+    def _eval_loader(self, stage: str, dataloader_idx: int) -> Any:
+        """The loader (as Lightning prepared it, distributed sampler included) of an eval batch."""
+        loaders = self.trainer.val_dataloaders if stage == "val" else self.trainer.test_dataloaders
+        if isinstance(loaders, Mapping):
+            loaders = list(loaders.values())
+        if isinstance(loaders, (list, tuple)):
+            return loaders[dataloader_idx] if dataloader_idx < len(loaders) else None
+        return loaders if dataloader_idx == 0 else None
+
+    def _sample_index(
+        self, stage: str, batch: dict[str, Any], batch_idx: int, dataloader_idx: int
+    ) -> Tensor | None:
+        """``[B]`` dataset indices of the batch's samples, or ``None`` when unknown.
+
+        The metrics count a sample once per index, which drops the samples that the
+        distributed sampler repeats to pad the ranks (see :class:`DisparityMetrics`).
+        """
+        if self._trainer is None:  # called by hand, outside a Trainer: nothing is repeated
+            return None
+        key = (stage, dataloader_idx)
+        if key not in self._eval_batches:
+            batches = loader_batch_indices(self._eval_loader(stage, dataloader_idx))
+            self._eval_batches[key] = batches
+            if batches is None:
+                self._warn_unknown_index(stage, dataloader_idx, "the loader has no batch sampler")
+        batches = self._eval_batches[key]
+        if batches is None:
+            return None
+        size = batch["left"].shape[0]
+        if batch_idx >= len(batches) or len(batches[batch_idx]) != size:
+            self._eval_batches[key] = None  # the replayed order is wrong: stop using it
+            self._warn_unknown_index(
+                stage, dataloader_idx, f"its batch sampler disagrees with batch {batch_idx}"
+            )
+            return None
+        return torch.tensor(batches[batch_idx], dtype=torch.long, device=self.device)
+
+    def _warn_unknown_index(self, stage: str, dataloader_idx: int, why: str) -> None:
+        if self.trainer.world_size > 1:
+            log.warning(
+                "%s loader %d: %s, so the samples' dataset indices are unknown and the samples "
+                "the distributed sampler repeats count twice in the metrics",
+                stage,
+                dataloader_idx,
+                why,
+            )
+
+    def _forget_eval_batches(self, stage: str) -> None:
+        # a new epoch may rebuild the loaders or reshuffle a shuffled sampler
+        for key in [k for k in self._eval_batches if k[0] == stage]:
+            del self._eval_batches[key]
+
+    def on_validation_epoch_start(self) -> None:
+        self._forget_eval_batches("val")
+
     def validation_step(
         self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0
     ) -> None:
         pred = self.predict_disparity(batch["left"], batch["right"])
+        index = self._sample_index("val", batch, batch_idx, dataloader_idx)
         self._metric(self.val_metrics, str(dataloader_idx)).update(
-            pred, batch["disp"], batch["valid"]
+            pred, batch["disp"], batch["valid"], index
         )
         if batch_idx == 0 and dataloader_idx == 0:
             self._log_images("val", batch, pred)
@@ -263,11 +346,15 @@ class StereoLitModule(pl.LightningModule):
             masks["occ"] = valid & batch["occ"]
         return masks
 
+    def on_test_epoch_start(self) -> None:
+        self._forget_eval_batches("test")
+
     def test_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
         pred = self.predict_disparity(batch["left"], batch["right"])
+        index = self._sample_index("test", batch, batch_idx, dataloader_idx)
         for split, mask in self._test_masks(batch).items():
             key = f"{dataloader_idx}_{split}"
-            self._metric(self.test_metrics, key).update(pred, batch["disp"], mask)
+            self._metric(self.test_metrics, key).update(pred, batch["disp"], mask, index)
 
     def on_test_epoch_end(self) -> None:
         self._log_epoch_metrics("test", self.test_metrics)
@@ -277,8 +364,13 @@ class StereoLitModule(pl.LightningModule):
 
         With several loaders (e.g. KITTI 2012 and 2015 of ``kitti_mix``) the un-named value is the
         mean over the loaders, so ``val/epe`` stays the metric a checkpoint monitors.
+
+        Under DDP every rank computes the same values (``compute()`` gathers all ranks' images);
+        they are logged with ``sync_dist=True, reduce_fx="max"``, which returns that value
+        unchanged (a mean could round it) and tells Lightning the value is already global.
         """
         names = self._loader_names(stage)
+        synced = {"sync_dist": True, "reduce_fx": "max"}
         per_split: dict[str, list[dict[str, Tensor]]] = {}
         for key, metric in store.items():
             if metric.update_count == 0:
@@ -290,11 +382,12 @@ class StereoLitModule(pl.LightningModule):
             per_split.setdefault(prefix, []).append(values)
             if names is not None and len(names) > 1:
                 for name, value in values.items():
-                    self.log(f"{prefix}/{names[int(idx)]}/{name}", value)
+                    self.log(f"{prefix}/{names[int(idx)]}/{name}", value, **synced)
         for prefix, all_values in per_split.items():
             for name in all_values[0]:
                 mean = torch.stack([v[name] for v in all_values]).mean()
-                self.log(f"{prefix}/{name}", mean, prog_bar=prefix == "val" and name == "epe")
+                prog_bar = prefix == "val" and name == "epe"
+                self.log(f"{prefix}/{name}", mean, prog_bar=prog_bar, **synced)
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
         return self.predict_disparity(batch["left"], batch["right"])

@@ -19,7 +19,7 @@ from omegaconf import DictConfig
 from icg_lightning.checkpoints import build_network, load_checkpoint
 from icg_lightning.data.io import read_image, write_image, write_kitti_disparity, write_pfm
 from icg_lightning.module import StereoLitModule
-from icg_lightning.utils import flush_denormals
+from icg_lightning.utils import entry_point, flush_denormals
 from icg_lightning.viz import disparity_image
 
 log = logging.getLogger(__name__)
@@ -34,6 +34,7 @@ def _write(disp: torch.Tensor, out_dir: Path, name: str, kitti_format: bool) -> 
 
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="predict")
+@entry_point
 def main(cfg: DictConfig) -> None:
     flush_denormals()
     net = build_network(load_checkpoint(cfg.ckpt_path), cfg.get("model"))

@@ -40,6 +40,9 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 from scipy import stats
 
+from icg_lightning.provenance import git_revision
+from icg_lightning.utils import entry_point
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -109,28 +112,6 @@ def plan(cfg: DictConfig) -> list[PlannedRun]:
 def pending(cfg: DictConfig) -> list[PlannedRun]:
     """The planned runs whose JSON does not exist yet (a finished run is never redone)."""
     return [r for r in plan(cfg) if not r.result_path.is_file()]
-
-
-def git_revision(repo: str | Path = ".") -> dict[str, Any]:
-    """``{"commit": sha or None, "dirty": bool}`` of the source tree the run used.
-
-    ``dirty`` counts changes to tracked files only: the study's own result files are untracked
-    while it runs.
-    """
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True
-        ).stdout.strip()
-        status = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=repo,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return {"commit": None, "dirty": None}
-    return {"commit": commit, "dirty": bool(status)}
 
 
 def summarise_training(metrics_csv: str | Path, last: int = 100) -> dict[str, float]:
@@ -381,6 +362,7 @@ def write_summary(results_dir: str | Path, baseline: str = "none") -> tuple[Path
 
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="study")
+@entry_point
 def main(cfg: DictConfig) -> None:
     OmegaConf.resolve(cfg)
     if cfg.baseline not in cfg.arms:

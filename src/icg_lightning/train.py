@@ -24,9 +24,11 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from icg_lightning.callbacks import find_last_checkpoint
 from icg_lightning.checkpoints import load_checkpoint, network_state_dict
+from icg_lightning.provenance import write_run_info
 from icg_lightning.utils import (
     benchmark_config,
     data_option_name,
+    entry_point,
     eval_trainer_kwargs,
     evaluate_benchmark,
     flush_denormals,
@@ -88,6 +90,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     """Fit and test according to ``cfg``; returns the collected metrics."""
     flush_denormals()
     out_dir = Path(cfg.paths.output_dir)
+    write_run_info(cfg, out_dir)
     datamodule, module = build(cfg)
     n_net = sum(p.numel() for p in module.net.parameters())
     n_icg = sum(p.numel() for p in module.icg.parameters()) if module.icg is not None else 0
@@ -140,6 +143,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="train")
+@entry_point
 def main(cfg: DictConfig) -> float | None:
     metrics = train(cfg)
     value = metrics.get(cfg.get("optimized_metric") or "")

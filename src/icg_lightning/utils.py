@@ -5,6 +5,9 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import os
+import sys
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -14,6 +17,7 @@ import lightning.pytorch as pl
 import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from icg_lightning.data.io import write_image, write_pfm
@@ -27,6 +31,9 @@ __all__ = [
     "CONF_DIR",
     "flush_denormals",
     "task_wrapper",
+    "entry_point",
+    "user_error",
+    "one_line",
     "instantiate_list",
     "benchmark_config",
     "data_option_name",
@@ -52,15 +59,97 @@ def flush_denormals() -> bool:
 
 
 def task_wrapper(task: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:
-    """Log a failing job's exception and re-raise it (Hydra's multirun reports it per job)."""
+    """Log a failing job's exception and re-raise it (Hydra's multirun reports it per job).
+
+    A user error (:func:`user_error`) is left to :func:`entry_point`, which reports it in one
+    line; anything else is logged with its traceback.
+    """
 
     @functools.wraps(task)
     def wrapped(cfg: DictConfig) -> Any:
         try:
             return task(cfg)
-        except Exception:
-            log.exception("task failed")
+        except Exception as error:
+            if user_error(error) is None:  # a user error is reported by entry_point
+                log.exception("task failed")
             raise
+
+    return wrapped
+
+
+def _user_error_types() -> tuple[type[BaseException], ...]:
+    from icg_lightning.checkpoints import CheckpointError
+    from icg_lightning.data.io import StereoFileError
+    from icg_lightning.teachers.weights import TeacherWeightsError
+
+    # ValueError / FileNotFoundError: what the project raises for a bad option or a missing
+    # path (every such message names the option or the path).
+    return (StereoFileError, TeacherWeightsError, CheckpointError, ValueError, FileNotFoundError)
+
+
+def user_error(error: BaseException) -> BaseException | None:
+    """The project's own error behind ``error`` (Hydra wraps constructor errors), or ``None``.
+
+    Follows ``__cause__`` through ``hydra.errors.InstantiationException`` and the like (never
+    ``__context__``: an error handled on the way is not the cause); an error of another type (a
+    bug, an out-of-memory) is not a user error.
+    """
+    types = _user_error_types()
+    seen = set()
+    while error is not None and id(error) not in seen:
+        seen.add(id(error))
+        if isinstance(error, types) and not type(error).__module__.startswith("hydra"):
+            return error
+        error = error.__cause__  # explicit `raise ... from`, as Hydra's instantiate does
+    return None
+
+
+def one_line(error: BaseException) -> str:
+    """``"<message> [<Type> at <file>:<line>]"``: the message and where it was raised."""
+    where = ""
+    tb = error.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    if tb is not None:
+        where = f" at {Path(tb.tb_frame.f_code.co_filename).name}:{tb.tb_lineno}"
+    message = " ".join(str(error).split())
+    return f"{message} [{type(error).__name__}{where}]"
+
+
+def _in_multirun() -> bool:
+    try:
+        return HydraConfig.get().mode == RunMode.MULTIRUN
+    except ValueError:  # not inside a Hydra job
+        return False
+
+
+def entry_point(main: Callable[..., Any]) -> Callable[..., Any]:
+    """Wrap an entry point's ``main``: a user error ends it with one line and exit status 1.
+
+    Goes between ``@hydra.main`` and the function (Hydra's own handler would print a
+    traceback first).
+
+    The line goes to stderr as ``error: <message> [<Type> at <file>:<line>]``; nothing else is
+    printed (no traceback from the task, none from Hydra). ``HYDRA_FULL_ERROR=1`` re-raises
+    instead, with the whole traceback. Other exceptions (bugs) propagate as before.
+    """
+
+    @functools.wraps(main)
+    def wrapped(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return main(*args, **kwargs)
+        except Exception as error:
+            cause = user_error(error)
+            if cause is None or os.environ.get("HYDRA_FULL_ERROR") == "1" or _in_multirun():
+                raise  # a sweep records the failed job and goes on
+            message = f"error: {one_line(cause)}"
+            print(message, file=sys.stderr)  # noqa: T201 - the CLI's message
+            # the run's log file keeps it too (the console has it already)
+            record = log.makeRecord(log.name, logging.ERROR, __file__, 0, message, None, None)
+            for handler in logging.getLogger().handlers:
+                if isinstance(handler, logging.FileHandler):
+                    handler.handle(record)
+            sys.exit(1)
 
     return wrapped
 
@@ -93,10 +182,19 @@ def evaluate_benchmark(
     data: DictConfig | pl.LightningDataModule,
     trainer_kwargs: dict[str, Any],
 ) -> tuple[dict[str, float], pl.LightningDataModule]:
-    """Run ``trainer.test`` of ``module`` on a data module (or its config); the ``test*/`` metrics."""
+    """Run ``trainer.test`` of ``module`` on a data module (or its config); the ``test*/`` metrics.
+
+    ``trainer_kwargs`` may ask for several processes (``strategy="ddp"``, ``"ddp_spawn"``): the
+    metrics are gathered over all of them, each sample counted once, and every process (the
+    launching one under ``ddp_spawn``) gets the same figures.
+    """
     datamodule = data if isinstance(data, pl.LightningDataModule) else hydra.utils.instantiate(data)
     trainer = pl.Trainer(logger=False, enable_checkpointing=False, **trainer_kwargs)
-    results = trainer.test(module, datamodule=datamodule, verbose=False)
+    with warnings.catch_warnings():
+        # Lightning advises one device because its sampler repeats samples to pad the ranks:
+        # the metrics count those once, so the advice does not apply here.
+        warnings.filterwarnings("ignore", message="Using `DistributedSampler` with the dataloaders")
+        results = trainer.test(module, datamodule=datamodule, verbose=False)
     merged: dict[str, float] = {}
     for r in results:
         merged.update({k: float(v) for k, v in r.items()})
@@ -111,11 +209,26 @@ def data_option_name() -> str:
         return "data"
 
 
-def eval_trainer_kwargs(cfg: DictConfig) -> dict[str, Any]:
-    """Trainer arguments for testing: the run's hardware and limits, one device."""
-    keys = ("accelerator", "precision", "limit_test_batches", "fast_dev_run")
+def eval_trainer_kwargs(cfg: DictConfig, distributed: bool = False) -> dict[str, Any]:
+    """Trainer arguments for testing: the run's hardware and limits.
+
+    Args:
+        cfg: the run's config (``cfg.trainer``, ``cfg.paths.output_dir``).
+        distributed: keep the run's ``devices``, ``num_nodes``, ``strategy`` and
+            ``use_distributed_sampler`` (``eval trainer=ddp``). The figures are those of one
+            process: :class:`~icg_lightning.metrics.DisparityMetrics` counts the samples the
+            distributed sampler repeats once. ``False``: one device, what ``train``'s final
+            test uses (its result files and pictures are written by every process).
+
+    Returns:
+        Keyword arguments for ``lightning.pytorch.Trainer``.
+    """
+    keys = ["accelerator", "precision", "limit_test_batches", "fast_dev_run"]
+    if distributed:
+        keys += ["devices", "num_nodes", "strategy", "use_distributed_sampler"]
     kwargs = {k: cfg.trainer[k] for k in keys if k in cfg.trainer}
-    kwargs["devices"] = 1  # metrics of a single process: no DDP duplication at test time
+    if not distributed:
+        kwargs["devices"] = 1
     kwargs["default_root_dir"] = cfg.paths.output_dir
     return kwargs
 

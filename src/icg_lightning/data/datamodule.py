@@ -13,13 +13,35 @@ likewise, ``meta`` a dict of lists (``dataset``, ``id``) and stacked tensors (``
 ``val_dataset`` / ``test_dataset`` may also be a mapping ``name -> partial``: the loader method
 then returns one loader per entry, in that order (``val_names`` / ``test_names`` hold the names,
 Lightning passes the index as ``dataloader_idx``).
+
+Bad files (see :mod:`icg_lightning.data.verify`):
+
+* ``verify`` (``data.verify=true|false|auto``): at :meth:`~StereoDataModule.setup`, every file of
+  each dataset built is opened once and its header checked (PNG signature/IHDR/IEND, PFM header
+  against the file's length, KITTI disparities 16-bit gray, one size per sample), and ALL bad
+  files are reported in one :class:`~icg_lightning.data.verify.VerificationError` (a
+  ``StereoFileError``) that lists each with what is wrong. ``auto`` (the default) verifies a
+  dataset with fewer than :data:`~icg_lightning.data.verify.AUTO_VERIFY_MAX_FILES` (10,000)
+  files: KITTI, Middlebury, the synthetic set, not SceneFlow (141,816 files). Whatever
+  ``verify`` says, a missing file stops set-up (a ``stat`` per file, as the datasets always
+  did), every missing file listed at once.
+* ``on_error`` (``data.on_error=raise|skip``): what a ``StereoFileError`` raised when a training
+  sample is drawn does (a file damaged inside, a value a header cannot show, a file that went
+  bad after set-up). ``raise`` (default) stops training as before; ``skip`` replaces the sample
+  by the next index that reads, logs a warning naming the file, and counts it:
+  :meth:`~StereoDataModule.skipped` returns the count and the files, and the module logs them at
+  the end of every training epoch that skipped one and at teardown. Validation and test loaders
+  never skip: a metric over a silently changed set would not be the benchmark's, so a bad
+  evaluation file raises with either setting.
 """
 
 from __future__ import annotations
 
+import inspect
 import logging
+import multiprocessing
 import random
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +51,10 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from torchdata.stateful_dataloader import StatefulDataLoader
 
-__all__ = ["RandomStateDataset", "StereoDataModule"]
+from icg_lightning.data.io import StereoFileError
+from icg_lightning.data.verify import FileProblem, VerificationError, verify_dataset
+
+__all__ = ["RandomStateDataset", "SkipBadSamples", "SkipCounter", "StereoDataModule"]
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +97,155 @@ class RandomStateDataset(Dataset):
         random.setstate((version, tuple(internal), gauss_next))
 
 
+class SkipCounter:
+    """Skipped training samples, counted across the loader's worker processes.
+
+    The workers are separate processes, so the count and the names live in shared memory
+    (``multiprocessing.Array``), handed to the workers with the dataset like any of its
+    attributes; the main process reads them with :meth:`count` and :meth:`files`.
+
+    Args:
+        capacity: bytes for the file names (UTF-8, one per line); names beyond it are counted
+            but not kept (:meth:`files` then ends with a note).
+    """
+
+    def __init__(self, capacity: int = 64 * 1024) -> None:
+        self._names = multiprocessing.Array("c", capacity)  # its lock also guards the counters
+        self._used = multiprocessing.RawValue("q", 0)
+        self._count = multiprocessing.RawValue("q", 0)
+        self._dropped = multiprocessing.RawValue("q", 0)
+
+    def add(self, name: str) -> None:
+        """Count one skip of the sample that read ``name``; keep the name once."""
+        line = name.replace("\n", " ").encode("utf-8", "replace") + b"\n"
+        with self._names.get_lock():
+            self._count.value += 1
+            used = self._used.value
+            if (b"\n" + line) in b"\n" + self._names.raw[:used]:
+                return
+            if used + len(line) > len(self._names):
+                self._dropped.value += 1
+                return
+            self._names[used : used + len(line)] = line
+            self._used.value = used + len(line)
+
+    def count(self) -> int:
+        """How many draws were skipped (a bad file drawn in two epochs counts twice)."""
+        with self._names.get_lock():
+            return int(self._count.value)
+
+    def files(self) -> list[str]:
+        """The distinct bad files, in the order they were first skipped."""
+        with self._names.get_lock():
+            raw, dropped = self._names.raw[: self._used.value], int(self._dropped.value)
+        names = raw.decode("utf-8", "replace").splitlines()
+        return names + ([f"... and {dropped} more, not kept"] if dropped else [])
+
+
+class SkipBadSamples(Dataset):
+    """Training samples whose files fail to read are replaced by the next index that reads.
+
+    ``data.on_error=skip``. Only the project's :class:`~icg_lightning.data.io.StereoFileError`
+    (what every reader raises for a missing, undecodable or implausible file) is caught; any
+    other error still stops training. The replacement is deterministic (index + 1, + 2, ...,
+    wrapping around), so two runs over the same files draw the same samples.
+
+    Args:
+        dataset: the training dataset.
+        counter: where skips are counted.
+        max_tries: give up (and raise) after this many consecutive bad samples: a data set in
+            which almost nothing reads is a broken set, not a few bad files.
+    """
+
+    def __init__(self, dataset: Dataset, counter: SkipCounter, max_tries: int = 100) -> None:
+        self.dataset, self.counter, self.max_tries = dataset, counter, int(max_tries)
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> Any:
+        size = len(self.dataset)
+        tries = min(self.max_tries, size)
+        for attempt in range(tries):
+            current = (index + attempt) % size
+            try:
+                return self.dataset[current]
+            except StereoFileError as err:
+                name = str(err.path) if err.path is not None else str(err)
+                self.counter.add(name)
+                log.warning(
+                    "on_error=skip: training sample %d skipped, sample %d drawn instead: %s",
+                    current, (current + 1) % size, err,
+                )  # fmt: skip
+                last = err
+        raise StereoFileError(
+            f"on_error=skip: {tries} consecutive training samples from index {index} failed to "
+            f"read, the last with: {last}",
+            last.path,
+        ) from last
+
+
+class _ReportAtEnd:
+    """An iterator that calls ``report()`` once it has yielded its epoch's last batch.
+
+    Lightning stops an epoch after ``len(loader)`` batches without asking for one more, so
+    waiting for ``StopIteration`` would never report; when the last batch has arrived, every
+    sample of the epoch has been read (workers deliver batches in order).
+    """
+
+    def __init__(self, iterator: Iterator, report: Callable[[], None]) -> None:
+        self.iterator, self.report, self.reported = iterator, report, False
+
+    def __iter__(self) -> _ReportAtEnd:
+        return self
+
+    def __next__(self) -> Any:
+        try:
+            batch = next(self.iterator)
+        except StopIteration:
+            self._report()
+            raise
+        # _num_yielded counts from the epoch's start, also in a resumed epoch.
+        if getattr(self.iterator, "_num_yielded", 0) >= len(self.iterator):
+            self._report()
+        return batch
+
+    def _report(self) -> None:
+        if not self.reported:
+            self.reported = True
+            self.report()
+
+    def __len__(self) -> int:
+        return len(self.iterator)
+
+    def __getattr__(self, name: str) -> Any:  # anything else is the loader's own iterator's
+        return getattr(self.iterator, name)
+
+
+class _SkipReportingLoader(StatefulDataLoader):
+    """The training loader with ``on_error=skip``: reports the skips after every epoch.
+
+    Only ``__iter__`` differs, and the iterator it wraps is the one StatefulDataLoader keeps,
+    so the loader's ``state_dict`` (the resume position) is unchanged. ``report`` is set after
+    construction; a copy that Lightning re-creates from the constructor arguments (a distributed
+    sampler) has none and reports at teardown only.
+    """
+
+    report: Callable[[], None] | None = None
+
+    def __iter__(self):
+        iterator = super().__iter__()
+        return iterator if self.report is None else _ReportAtEnd(iterator, self.report)
+
+
+def _accepts(factory: Callable[..., object], name: str) -> bool:
+    """Whether ``factory`` (a class or a partial) takes the keyword argument ``name``."""
+    try:
+        return name in inspect.signature(factory).parameters
+    except (TypeError, ValueError):  # no signature to read (a builtin)
+        return False
+
+
 class StereoDataModule(L.LightningDataModule):
     """Train / val / test loaders over stereo datasets that follow the sample contract.
 
@@ -93,6 +267,13 @@ class StereoDataModule(L.LightningDataModule):
             randomness (with and without ICG heads) still see the same batches in the same
             order with the same crops, which is what makes a paired study paired.
             ``python -m icg_lightning.train`` passes the run's ``seed``.
+        verify: check every file's header at :meth:`setup` and report all bad files in one
+            error: ``True``, ``False``, or ``"auto"`` = datasets with fewer than
+            :data:`~icg_lightning.data.verify.AUTO_VERIFY_MAX_FILES` (10,000) files. Missing
+            files are reported at set-up in every case (module docstring).
+        on_error: ``"raise"`` or ``"skip"``: what a bad file found when a TRAINING sample is
+            drawn does (:class:`SkipBadSamples`); evaluation loaders always raise.
+        progress: show the verification's tqdm bar; None = only when stderr is a terminal.
     """
 
     def __init__(
@@ -108,8 +289,18 @@ class StereoDataModule(L.LightningDataModule):
         pin_memory: bool = False,
         persistent_workers: bool | None = None,
         seed: int | None = None,
+        verify: bool | str = "auto",
+        on_error: str = "raise",
+        progress: bool | None = None,
     ) -> None:
         super().__init__()
+        if isinstance(verify, str) and verify.lower() in ("true", "false"):
+            verify = verify.lower() == "true"  # e.g. an environment variable's value
+        if verify not in (True, False, "auto"):
+            raise ValueError(f"data.verify must be true, false or auto, got {verify!r}")
+        if on_error not in ("raise", "skip"):
+            raise ValueError(f"data.on_error must be raise or skip, got {on_error!r}")
+        self.verify, self.on_error, self.progress = verify, on_error, progress
         self.root = None if root is None else str(root)
         self.factories = {"train": train_dataset, "val": val_dataset, "test": test_dataset}
         self.prepare = prepare
@@ -120,29 +311,84 @@ class StereoDataModule(L.LightningDataModule):
         )
         self.seed = None if seed is None else int(seed)
         self.datasets: dict[str, dict[str, Dataset]] = {}
+        # Files whose headers were found good, with their sizes: val and test often share them.
+        self._verified: dict[Path, tuple[int, int] | None] = {}
+        self._deferred: dict[tuple[str, str], bool] = {}  # (split, name) -> built check_files=False
+        self._skips: SkipCounter | None = None
+        self._skips_reported = 0
 
     def prepare_data(self) -> None:
         if self.prepare is not None:
             self.prepare(root=self.root)
 
     def setup(self, stage: str | None = None) -> None:
-        """Build the datasets the stage needs (all configured ones for ``stage=None``)."""
+        """Build the datasets the stage needs (all configured ones for ``stage=None``).
+
+        Then check their files (``verify``, module docstring): every bad file of every dataset
+        built here is reported at once.
+
+        Raises:
+            ValueError: a dataset is empty.
+            VerificationError: bad or missing files (a ``StereoFileError`` listing each one);
+                the datasets of this call are dropped, so a later call checks them again.
+        """
         wanted = {
             "fit": ("train", "val"),
             "validate": ("val",),
             "test": ("test",),
             "predict": ("test",),
         }.get(stage, ("train", "val", "test"))
-        for split in wanted:
-            factory = self.factories[split]
-            if factory is None or split in self.datasets:
-                continue
-            named = factory if isinstance(factory, Mapping) else {split: factory}
-            self.datasets[split] = {name: make(root=self.root) for name, make in named.items()}
+        built: list[str] = []
+        try:
+            for split in wanted:
+                factory = self.factories[split]
+                if factory is None or split in self.datasets:
+                    continue
+                self.datasets[split] = self._build(split, factory)
+                built.append(split)
+            self._check_files(built)
+        except BaseException:
+            # Dropped, so that the next call builds and checks them again.
+            for split in built:
+                self.datasets.pop(split, None)
+            raise
+
+    def _build(self, split: str, factory) -> dict[str, Dataset]:
+        """The datasets of one split, name -> dataset."""
+        named = factory if isinstance(factory, Mapping) else {split: factory}
+        datasets = {}
+        for name, make in named.items():
+            # A dataset that can leaves its "every pair is complete" check to _check_files,
+            # which lists every missing file at once instead of stopping at the first.
+            kwargs = {"check_files": False} if _accepts(make, "check_files") else {}
+            datasets[name] = dataset = make(root=self.root, **kwargs)
+            self._deferred[split, name] = bool(kwargs)
+            if len(dataset) == 0:
+                raise ValueError(f"{split} dataset {name!r} under {self.root} is empty")
+            log.info("%s split: %s has %d samples", split, name, len(dataset))
+        return datasets
+
+    def _check_files(self, splits: list[str]) -> None:
+        """Verify the datasets of ``splits``; raise once for all their bad files."""
+        problems: list[FileProblem] = []
+        checked = 0
+        for split in splits:
             for name, dataset in self.datasets[split].items():
-                if len(dataset) == 0:
-                    raise ValueError(f"{split} dataset {name!r} under {self.root} is empty")
-                log.info("%s split: %s has %d samples", split, name, len(dataset))
+                report = verify_dataset(
+                    dataset,
+                    where=f"{split}/{name}",
+                    verify=self.verify,
+                    require_existing=self._deferred[split, name],
+                    known=self._verified,
+                    progress=self.progress,
+                )
+                problems += report.problems
+                self._verified.update(report.good)
+                checked += report.files
+        if problems:
+            for problem in problems:  # the error lists the first MAX_LISTED, the log all
+                log.error("bad data file [%s] %s", problem.where, problem)
+            raise VerificationError(problems, checked)
 
     def _get(self, split: str) -> dict[str, Dataset]:
         if self.factories[split] is None:
@@ -156,16 +402,20 @@ class StereoDataModule(L.LightningDataModule):
 
     def _loader(self, dataset: Dataset, batch_size: int, train: bool) -> DataLoader:
         if not train:
-            loader_class = DataLoader
+            loader_class = DataLoader  # never skips: a metric over a changed set would lie
         else:
             # A resumed run continues the stream where it stopped: StatefulDataLoader saves the
             # sampler's position in the checkpoint (Lightning stores any loader's state_dict),
             # and RandomStateDataset its workers' random state (the crops).
-            loader_class, dataset = StatefulDataLoader, RandomStateDataset(dataset)
+            loader_class = StatefulDataLoader
+            if self.on_error == "skip":
+                loader_class = _SkipReportingLoader
+                dataset = SkipBadSamples(dataset, self._skip_counter())
+            dataset = RandomStateDataset(dataset)
         generator = None
         if train and self.seed is not None:
             generator = torch.Generator().manual_seed(self.seed)
-        return loader_class(
+        loader = loader_class(
             dataset,
             batch_size=batch_size,
             shuffle=train,
@@ -175,6 +425,44 @@ class StereoDataModule(L.LightningDataModule):
             persistent_workers=self.persistent_workers and self.num_workers > 0,
             generator=generator,
         )
+        if isinstance(loader, _SkipReportingLoader):
+            loader.report = self.log_skipped
+        return loader
+
+    def _skip_counter(self) -> SkipCounter:
+        if self._skips is None:  # made on demand: shared memory only where skip is used
+            self._skips = SkipCounter()
+        return self._skips
+
+    def skipped(self) -> dict[str, Any]:
+        """The training samples skipped so far (``on_error=skip``), in all epochs.
+
+        Returns:
+            ``{"count": int, "files": list[str]}``: how many draws were replaced, and the
+            distinct bad files (the error's message where it named no file), first seen first.
+        """
+        if self._skips is None:
+            return {"count": 0, "files": []}
+        return {"count": self._skips.count(), "files": self._skips.files()}
+
+    def log_skipped(self) -> dict[str, Any]:
+        """Log :meth:`skipped` as a warning if anything was skipped since the last call.
+
+        Called at the end of every training epoch and at teardown. Returns :meth:`skipped`.
+        """
+        skipped = self.skipped()
+        new = skipped["count"] - self._skips_reported
+        if new > 0:
+            self._skips_reported = skipped["count"]
+            log.warning(
+                "on_error=skip: training samples skipped: %d since the last report, %d in all; "
+                "bad files (%d): %s",
+                new, skipped["count"], len(skipped["files"]), ", ".join(skipped["files"]),
+            )  # fmt: skip
+        return skipped
+
+    def teardown(self, stage: str) -> None:
+        self.log_skipped()
 
     def _eval_loaders(self, split: str):
         loaders = [self._loader(d, self.eval_batch_size, False) for d in self._get(split).values()]

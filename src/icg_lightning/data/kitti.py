@@ -69,6 +69,9 @@ class KittiDataset(Dataset):
         max_disp_valid: optional exclusive upper limit for ``valid``; ``None`` keeps all GT.
         transform: optional ``sample -> sample`` callable applied last.
         subdir: optional folder below ``root`` (for configs whose ``root`` holds both years).
+        check_files: check here that every left image has its right image and ground truth.
+            False leaves that to the caller, which can then report every missing file at once
+            (:class:`~icg_lightning.data.datamodule.StereoDataModule` does, via :meth:`files`).
 
     Sample: ``left``/``right`` float32 ``[3, H, W]`` in ``[0, 1]``, ``disp`` float32 ``[1, H, W]``,
     ``valid``/``noc_valid`` bool ``[1, H, W]``, ``meta = {"dataset": "kitti2015", "id":
@@ -85,6 +88,7 @@ class KittiDataset(Dataset):
         max_disp_valid: float | None = None,
         transform=None,
         subdir: str | None = None,
+        check_files: bool = True,
     ) -> None:
         if year not in KITTI_LAYOUTS:
             raise ValueError(f"KITTI year must be 2012 or 2015, got {year!r}")
@@ -96,7 +100,7 @@ class KittiDataset(Dataset):
         self.layout = KITTI_LAYOUTS[self.year]
         self.max_disp_valid, self.transform = max_disp_valid, transform
         folder = self.root / ("testing" if split == "test" else "training")
-        self.folder = folder
+        self.folder, self.check_files = folder, check_files
         ids = self._scan(folder, with_gt=split != "test")
         if split in ("train", "val"):
             val = self._val_ids(ids, val_ids, num_val)
@@ -126,7 +130,7 @@ class KittiDataset(Dataset):
         if not ids:
             raise StereoFileError(f"KITTI {self.year}: no *_10.png left images in {left_dir}")
         kinds = ("right", "disp", "noc") if with_gt else ("right",)
-        for kind in kinds:
+        for kind in kinds if self.check_files else ():
             missing = [i for i in ids if not (folder / self.layout[kind] / f"{i}.png").is_file()]
             if missing:
                 where = folder / self.layout[kind]
@@ -159,6 +163,14 @@ class KittiDataset(Dataset):
 
     def _path(self, kind: str, sample_id: str) -> Path:
         return self.folder / self.layout[kind] / f"{sample_id}.png"
+
+    #: Format of each role of :meth:`files` (see :mod:`icg_lightning.data.verify`).
+    file_formats = {"left": "image", "right": "image", "disp": "png16", "noc": "png16"}
+
+    def files(self, index: int) -> dict[str, Path]:
+        """The files sample ``index`` reads: role -> path (no ground truth for ``"test"``)."""
+        kinds = ("left", "right") if self.split == "test" else ("left", "right", "disp", "noc")
+        return {kind: self._path(kind, self.ids[index]) for kind in kinds}
 
     def __getitem__(self, index: int) -> dict:
         sample_id = self.ids[index]
@@ -206,8 +218,12 @@ class KittiMixDataset(ConcatDataset):
     Args:
         root: folder holding both datasets.
         kitti12_dir, kitti15_dir: their folders, relative to ``root`` (absolute paths work too).
-        split, num_val, max_disp_valid, transform: passed to both :class:`KittiDataset`.
+        split, num_val, max_disp_valid, transform, check_files: passed to both
+            :class:`KittiDataset`.
         val_ids: ``None``, ``"gwcnet"``, or a dict ``{2012: [...], 2015: [...]}``.
+
+    Its files are those of its two parts (:func:`icg_lightning.data.verify.dataset_files`
+    unpacks a ``ConcatDataset``).
     """
 
     def __init__(
@@ -220,11 +236,15 @@ class KittiMixDataset(ConcatDataset):
         num_val: int = 20,
         max_disp_valid: float | None = None,
         transform=None,
+        check_files: bool = True,
     ) -> None:
         parts = []
         for year, sub in ((2012, kitti12_dir), (2015, kitti15_dir)):
             ids = val_ids.get(year) if isinstance(val_ids, Mapping) else val_ids
             parts.append(
-                KittiDataset(Path(root) / sub, year, split, ids, num_val, max_disp_valid, transform)
-            )
+                KittiDataset(
+                    Path(root) / sub, year, split, ids, num_val, max_disp_valid, transform,
+                    check_files=check_files,
+                )
+            )  # fmt: skip
         super().__init__(parts)

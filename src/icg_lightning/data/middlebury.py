@@ -202,6 +202,9 @@ class MiddleburyDataset(Dataset):
         scenes: subset of scene names; ``None`` = every scene folder.
         max_disp_valid: optional exclusive upper limit for ``valid``.
         transform: optional ``sample -> sample`` callable applied last.
+        check_files: check here that every scene has its files. False leaves that to the
+            caller, which can then report every missing file at once
+            (:class:`~icg_lightning.data.datamodule.StereoDataModule` does, via :meth:`files`).
 
     Sample: ``left``/``right`` float32 ``[3, H, W]``, ``disp`` float32 ``[1, H, W]`` (0 where
     unknown), ``valid``/``noc_valid`` bool ``[1, H, W]``, optional ``disp_right``, and ``meta =
@@ -216,6 +219,7 @@ class MiddleburyDataset(Dataset):
         scenes: Sequence[str] | None = None,
         max_disp_valid: float | None = None,
         transform=None,
+        check_files: bool = True,
     ) -> None:
         if resolution not in ("F", "H", "Q"):
             raise ValueError(f"Middlebury resolution must be 'F', 'H' or 'Q', got {resolution!r}")
@@ -240,7 +244,7 @@ class MiddleburyDataset(Dataset):
             if unknown:
                 raise StereoFileError(f"Middlebury: scenes {unknown} not in {self.folder}")
             found = [s for s in found if s in set(scenes)]
-        for scene in found:
+        for scene in found if check_files else ():
             missing = [f for f in REQUIRED_FILES if not (self.folder / scene / f).is_file()]
             if missing:
                 raise StereoFileError(
@@ -255,6 +259,18 @@ class MiddleburyDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.scenes)
+
+    #: Format of each role of :meth:`files` (see :mod:`icg_lightning.data.verify`).
+    file_formats = {"left": "image", "right": "image", "disp": "pfm", "mask": "image",
+                    "calib": "file", "disp_right": "pfm"}  # fmt: skip
+
+    def files(self, index: int) -> dict[str, Path]:
+        """The files sample ``index`` reads: role -> path (``disp_right`` when every scene has it)."""
+        folder = self.folder / self.scenes[index]
+        names = dict(zip(("left", "right", "disp", "mask", "calib"), REQUIRED_FILES))
+        if self.with_right:
+            names["disp_right"] = "disp1GT.pfm"
+        return {role: folder / name for role, name in names.items()}
 
     def _ndisp(self, calib: dict, width: int, path: Path) -> int:
         ndisp = int(calib["ndisp"])

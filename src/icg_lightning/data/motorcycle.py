@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -48,6 +49,10 @@ class MotorcycleDataset(Dataset):
 
     def __len__(self) -> int:
         return 1
+
+    def files(self, index: int) -> dict[str, Path]:
+        """No files: the pair comes from the scikit-image package (nothing to verify)."""
+        return {}
 
     def __getitem__(self, index: int) -> dict:
         if not -1 <= index < 1:

@@ -83,11 +83,15 @@ class SceneFlowDataset(Dataset):
         with_right_disp: read the right disparity too and return ``disp_right`` and ``occ``;
             False skips that file (neither key is returned then).
         name: ``meta["dataset"]`` (the synthetic set reads as ``"synthetic"``).
+        check_files: check here that every left image has its other files. False leaves that
+            to the caller, which can then report every missing file at once
+            (:class:`~icg_lightning.data.datamodule.StereoDataModule` does, via :meth:`files`).
 
     Raises:
         FileNotFoundError: no expected layout under ``root`` (the message lists what was looked
             for where).
-        StereoFileError: a left image without its right image or disparity (names the file),
+        StereoFileError: a left image without its right image or disparity (names the file;
+            only with ``check_files``),
             or, when a sample is read, a disparity PFM with values outside ``[0, width]``
             (beyond ``read_pfm``'s tolerance), e.g. one with the wrong byte order.
     """
@@ -102,6 +106,7 @@ class SceneFlowDataset(Dataset):
         max_disp_valid: float | None = None,
         with_right_disp: bool = True,
         name: str = "sceneflow",
+        check_files: bool = True,
     ) -> None:
         if split not in ("train", "test"):
             raise ValueError(f"split must be 'train' or 'test', got {split!r}")
@@ -112,6 +117,7 @@ class SceneFlowDataset(Dataset):
             raise FileNotFoundError(f"SceneFlow root {self.root} does not exist")
         self.split, self.transform, self.name = split, transform, name
         self.max_disp_valid, self.with_right_disp = max_disp_valid, with_right_disp
+        self.check_files = check_files
         subsets = tuple(DEFAULT_SUBSETS[split] if subsets is None else subsets)
         unknown = set(subsets) - set(SUBSET_PATTERNS)
         if unknown:
@@ -152,7 +158,7 @@ class SceneFlowDataset(Dataset):
             disp_l = (disp_base / rel).with_suffix(".pfm")
             disp_r = (disp_base / rel.parent.parent / "right" / rel.name).with_suffix(".pfm")
             needed = [right, disp_l] + ([disp_r] if self.with_right_disp else [])
-            for path in needed:
+            for path in needed if self.check_files else ():
                 if not path.is_file():
                     raise StereoFileError(
                         f"SceneFlow pair is incomplete: missing {path} (for {left})"
@@ -163,6 +169,17 @@ class SceneFlowDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.samples)
+
+    #: Format of each role of :meth:`files` (see :mod:`icg_lightning.data.verify`).
+    file_formats = {"left": "image", "right": "image", "disp": "pfm", "disp_right": "pfm"}
+
+    def files(self, index: int) -> dict[str, Path]:
+        """The files sample ``index`` reads: role -> path (``disp_right`` with_right_disp only)."""
+        _, left, right, disp_l, disp_r = self.samples[index]
+        files = {"left": left, "right": right, "disp": disp_l}
+        if self.with_right_disp:
+            files["disp_right"] = disp_r
+        return files
 
     def __getitem__(self, index: int) -> dict:
         sample_id, left_path, right_path, disp_l_path, disp_r_path = self.samples[index]

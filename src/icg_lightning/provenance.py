@@ -1,0 +1,83 @@
+"""What a run was: the source revision, the seed, the resolved config, the software.
+
+``train`` writes ``run_info.json`` and ``config_resolved.yaml`` into every run folder, beside
+Hydra's ``.hydra/`` (which keeps the config as composed, interpolations unresolved), so that a
+result can be traced to the code and settings that made it.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+__all__ = ["git_revision", "write_run_info"]
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def git_revision(repo: str | Path = REPO) -> dict[str, Any]:
+    """``{"commit": sha or None, "dirty": bool or None}`` of the source tree at ``repo``.
+
+    ``dirty`` counts changes to tracked files only (untracked result files do not make a tree
+    dirty); both are ``None`` outside a git checkout.
+    """
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=repo,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": commit, "dirty": bool(status)}
+
+
+def write_run_info(cfg: DictConfig, out_dir: str | Path) -> Path:
+    """Write ``run_info.json`` (revision, seed, versions, command) and ``config_resolved.yaml``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    info = {
+        "git": git_revision(),
+        "seed": cfg.get("seed"),
+        "deterministic": bool(cfg.get("trainer", {}).get("deterministic", False)),
+        "argv": sys.argv,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "machine": platform.machine(),
+    }
+    (out_dir / "run_info.json").write_text(json.dumps(info, indent=2) + "\n")
+    resolved = OmegaConf.create(_resolved(cfg))
+    (out_dir / "config_resolved.yaml").write_text(OmegaConf.to_yaml(resolved))
+    return out_dir / "run_info.json"
+
+
+def _resolved(node: Any) -> Any:
+    """The config as plain values; a value that cannot be resolved here stays as written.
+
+    Outside a Hydra job (a config composed in a test) ``${hydra:...}`` cannot be resolved;
+    inside one everything resolves and this is ``OmegaConf.to_container(resolve=True)``.
+    """
+    if isinstance(node, DictConfig):
+        out = {}
+        for key in node:
+            try:
+                out[key] = _resolved(node[key])
+            except Exception:  # noqa: BLE001 - an unresolvable interpolation
+                out[key] = OmegaConf.to_container(node, resolve=False)[key]
+        return out
+    if isinstance(node, ListConfig):
+        return [_resolved(v) for v in node]
+    return node

@@ -1,0 +1,102 @@
+"""User errors end an entry point with one line naming the file or option, and exit status 1."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra.errors import InstantiationException
+
+from icg_lightning.checkpoints import CheckpointError, load_checkpoint
+from icg_lightning.data.io import StereoFileError
+from icg_lightning.utils import entry_point, one_line, user_error
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _run(module: str, *overrides: str, full_error: bool = False) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    if full_error:
+        env["HYDRA_FULL_ERROR"] = "1"
+    command = [sys.executable, "-m", f"icg_lightning.{module}", *overrides]
+    return subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+
+
+def test_corrupt_checkpoint_is_one_line_naming_the_file(tmp_path):
+    bad = tmp_path / "half.ckpt"
+    bad.write_bytes(b"PK\x03\x04 not a whole checkpoint")
+    done = _run("eval", f"ckpt_path={bad}", "data=motorcycle", f"hydra.run.dir={tmp_path / 'run'}")
+    assert done.returncode == 1
+    assert "Traceback" not in done.stdout + done.stderr
+    errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and str(bad) in errors[0] and "CheckpointError" in errors[0]
+    assert str(bad) in (tmp_path / "run" / "eval.log").read_text()  # the run's log keeps it
+
+
+def test_full_error_keeps_the_traceback(tmp_path):
+    done = _run(
+        "export",
+        f"ckpt_path={tmp_path / 'missing.ckpt'}",
+        f"hydra.run.dir={tmp_path / 'run'}",
+        full_error=True,
+    )
+    assert done.returncode == 1 and "Traceback" in done.stderr and "CheckpointError" in done.stderr
+
+
+def test_missing_dataset_root_one_line(tmp_path):
+    done = _run(
+        "train",
+        "data=kitti15",
+        f"data.root={tmp_path / 'nowhere'}",
+        "debug=fdr",
+        "icg=none",
+        f"hydra.run.dir={tmp_path / 'run'}",
+    )
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert done.stderr.strip().splitlines()[-1].startswith("error: KITTI 2015 root does not exist")
+
+
+def test_user_error_unwraps_hydra_and_ignores_context():
+    inner = StereoFileError("truncated PFM: a.pfm")
+    try:
+        try:
+            raise inner
+        except StereoFileError as e:
+            raise InstantiationException("Error in call to target 'X'") from e
+    except InstantiationException as wrapped:
+        assert user_error(wrapped) is inner
+    try:
+        try:
+            raise ValueError("handled on the way")
+        except ValueError:
+            raise RuntimeError("a bug") from None
+    except RuntimeError as bug:
+        assert user_error(bug) is None  # only __cause__ counts, and a RuntimeError is not ours
+    assert one_line(inner).startswith("truncated PFM: a.pfm [StereoFileError at test_errors.py:")
+    assert one_line(ValueError("bad\n  option")) == "bad option [ValueError]"  # never raised
+
+
+def test_entry_point_exit_status_and_passthrough(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("HYDRA_FULL_ERROR", raising=False)
+
+    @entry_point
+    def bad_checkpoint():
+        load_checkpoint(tmp_path / "nope.ckpt")
+
+    with pytest.raises(SystemExit) as exit_info:
+        bad_checkpoint()
+    assert exit_info.value.code == 1
+    line = capsys.readouterr().err.strip()
+    assert line.startswith("error: checkpoint not found:") and "nope.ckpt" in line
+    assert "CheckpointError at checkpoints.py:" in line
+
+    @entry_point
+    def bug():
+        raise RuntimeError("not a user error")
+
+    with pytest.raises(RuntimeError):
+        bug()
+    assert issubclass(CheckpointError, ValueError)
