@@ -1,11 +1,15 @@
-"""Gather the results of a Hydra sweep into one Markdown table (the paper's table layout).
+"""Gather the results of a Hydra sweep into one Markdown table, beside the paper's figures.
 
     python experiments/collect.py logs/ablation_full/multiruns/2026-12-13_10-00-00 \
         --metrics test/epe test/bad3 test_noc/epe test_occ/epe
 
-Each job folder of the sweep holds ``.hydra/overrides.yaml`` (what the job changed) and
-``results.json`` (``{benchmark: {metric: value}}``, written by ``train`` and ``eval``). One row per
-job and benchmark; the columns are the sweep's overrides, then the metrics asked for.
+Each job folder of the sweep holds ``.hydra/overrides.yaml`` (what the job changed),
+``.hydra/hydra.yaml`` (the config choices it ran with) and ``results.json`` (``{benchmark:
+{metric: value}}``, written by ``train`` and ``eval``). One row per job and benchmark; the
+columns are the sweep's overrides, then the metrics asked for. When a job is a row of one of
+the paper's SceneFlow tables (Table 4: components, GwcNet and IGEV-Stereo; Table 6: decoder
+depth; Table 7: non-occluded / occluded EPE) and was evaluated on SceneFlow, the paper's value
+of each metric and our difference to it stand beside ours (``paper <metric>``, ``Δ <metric>``).
 """
 
 from __future__ import annotations
@@ -16,19 +20,112 @@ from pathlib import Path
 
 import yaml
 
-__all__ = ["collect", "markdown_table"]
+__all__ = ["PAPER", "collect", "markdown_table", "paper_values"]
+
+# The published figures, from the paper's LaTeX source (tables "tab:ablation",
+# "tab:decoder", "tab:intra-cross"): EPE in px, >3px in %. Our keys: test/epe, test/bad3,
+# test_noc/epe, test_occ/epe.
+PAPER = {
+    # Table 4, GwcNet: L_intra, + L_cross_soft, + L_cross_hard
+    ("table4", "gwcnet", "none"): {"test/epe": 0.765, "test/bad3": 3.30},
+    ("table4", "gwcnet", "intra"): {"test/epe": 0.615, "test/bad3": 2.61},
+    ("table4", "gwcnet", "intra_soft"): {"test/epe": 0.608, "test/bad3": 2.56},
+    ("table4", "gwcnet", "full"): {"test/epe": 0.597, "test/bad3": 2.55},
+    # Table 4, IGEV-Stereo
+    ("table4", "igev", "none"): {"test/epe": 0.479, "test/bad3": 2.48},
+    ("table4", "igev", "intra"): {"test/epe": 0.452, "test/bad3": 2.37},
+    ("table4", "igev", "intra_soft"): {"test/epe": 0.449, "test/bad3": 2.36},
+    ("table4", "igev", "full"): {"test/epe": 0.447, "test/bad3": 2.34},
+    # Table 6, GwcNet: intra-view decoder depth (L_intra only), cross-view depth (full method)
+    ("table6", "intra", 1): {"test/epe": 0.631, "test/bad3": 2.74},
+    ("table6", "intra", 2): {"test/epe": 0.615, "test/bad3": 2.61},
+    ("table6", "intra", 4): {"test/epe": 0.623, "test/bad3": 2.68},
+    ("table6", "cross", 0): {"test/epe": 0.617, "test/bad3": 2.61},
+    ("table6", "cross", 4): {"test/epe": 0.597, "test/bad3": 2.55},
+    ("table6", "cross", 6): {"test/epe": 0.606, "test/bad3": 2.58},
+    # Table 7, GwcNet: EPE on non-occluded and occluded pixels
+    ("table7", "gwcnet", "none"): {"test_noc/epe": 0.413, "test_occ/epe": 2.58},
+    ("table7", "gwcnet", "intra"): {"test_noc/epe": 0.334, "test_occ/epe": 2.08},
+    ("table7", "gwcnet", "full"): {"test_noc/epe": 0.318, "test_occ/epe": 2.02},
+}
+DEFAULT_LAYERS = {"intra_layers": 2, "cross_layers": 4}
+
+
+def _choices(job: Path, overrides: list[str]) -> dict[str, object]:
+    """Config group choices (``model``, ``icg``, ``data``, ``experiment``) and ICG key overrides."""
+    choices: dict[str, object] = {}
+    hydra_yaml = job / ".hydra" / "hydra.yaml"
+    if hydra_yaml.is_file():
+        runtime = (yaml.safe_load(hydra_yaml.read_text()) or {}).get("hydra", {}).get("runtime", {})
+        choices.update(runtime.get("choices") or {})
+    for override in overrides:
+        key, _, value = override.lstrip("+~").partition("=")
+        choices[key] = value
+    return choices
+
+
+def paper_values(choices: dict[str, object]) -> tuple[str, dict[str, float]] | None:
+    """``(label, {metric: value})`` of the paper row a job reproduces, or ``None``.
+
+    A job matches only with the paper's settings: a SceneFlow data option, a GwcNet or IGEV
+    model, one of the four ``icg`` options and no weight override; decoder depths other than
+    the defaults match only within the Table 6 experiments.
+    """
+    if not str(choices.get("data", "")).startswith("sceneflow"):
+        return None
+    model = str(choices.get("model", ""))
+    family = (
+        "igev" if model.startswith("igev") else "gwcnet" if model.startswith("gwcnet") else None
+    )
+    icg = str(choices.get("icg", ""))
+    if family is None or icg not in ("none", "intra", "intra_soft", "full"):
+        return None
+    if any(str(k).startswith("icg.lambda") for k in choices):
+        return None
+    layers = {k: int(choices.get(f"icg.{k}", v)) for k, v in DEFAULT_LAYERS.items()}
+    experiment = str(choices.get("experiment", ""))
+    if experiment == "decoder_intra" and family == "gwcnet" and icg == "intra":
+        key = ("table6", "intra", layers["intra_layers"])
+        return (f"Table 6, intra {key[2]} layers", PAPER[key]) if key in PAPER else None
+    if experiment == "decoder_cross" and family == "gwcnet" and icg == "full":
+        key = ("table6", "cross", layers["cross_layers"])
+        return (f"Table 6, cross {key[2]} layers", PAPER[key]) if key in PAPER else None
+    if layers != DEFAULT_LAYERS:
+        return None
+    values = dict(PAPER[("table4", family, icg)])
+    label = f"Table 4, {family} {icg}"
+    if ("table7", family, icg) in PAPER:
+        values.update(PAPER[("table7", family, icg)])
+        label += " / Table 7"
+    return label, values
 
 
 def collect(sweep_dir: str | Path) -> list[dict[str, object]]:
-    """One dict per (job, benchmark): ``{"job", "overrides", "benchmark", <metrics>...}``."""
+    """One dict per (job, benchmark): ``{"job", "overrides", "benchmark", "paper", <metrics>}``.
+
+    ``paper`` is ``(label, values)`` of the matching paper row for the SceneFlow benchmark
+    (see :func:`paper_values`), else ``None``.
+    """
     rows = []
     for results_path in sorted(Path(sweep_dir).glob("*/results.json")):
         job = results_path.parent
         overrides_path = job / ".hydra" / "overrides.yaml"
         overrides = yaml.safe_load(overrides_path.read_text()) if overrides_path.is_file() else []
+        match = paper_values(_choices(job, overrides))
         for benchmark, metrics in json.loads(results_path.read_text()).items():
+            paper = (
+                match
+                if benchmark in ("data", "sceneflow") or benchmark.startswith("sceneflow")
+                else None
+            )
             rows.append(
-                {"job": job.name, "overrides": overrides, "benchmark": benchmark, **metrics}
+                {
+                    "job": job.name,
+                    "overrides": overrides,
+                    "benchmark": benchmark,
+                    "paper": paper,
+                    **metrics,
+                }
             )
     if not rows:
         raise FileNotFoundError(f"no */results.json under {sweep_dir}: is it a sweep folder?")
@@ -36,13 +133,30 @@ def collect(sweep_dir: str | Path) -> list[dict[str, object]]:
 
 
 def markdown_table(rows: list[dict[str, object]], metrics: list[str]) -> str:
-    """The rows as a Markdown table; overrides shared by every job are left out."""
+    """The rows as a Markdown table; overrides shared by every job are left out.
+
+    For each metric with a paper value in some row, two columns follow the metrics:
+    ``paper <metric>`` and ``Δ <metric>`` (ours minus the paper's), and a last column names the
+    paper row.
+    """
     shared = set.intersection(*(set(r["overrides"]) for r in rows))
+    compared = [m for m in metrics if any(r.get("paper") and m in r["paper"][1] for r in rows)]
     header = ["job", "overrides", "benchmark", *metrics]
+    header += [f"{prefix} {m}" for m in compared for prefix in ("paper", "Δ")]
+    if compared:
+        header.append("paper row")
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
         changed = " ".join(o for o in r["overrides"] if o not in shared) or "-"
         cells = [f"{r[m]:.3f}" if isinstance(r.get(m), float) else "" for m in metrics]
+        label, values = r.get("paper") or ("", {})
+        for m in compared:
+            ours, theirs = r.get(m), values.get(m)
+            cells.append(f"{theirs:.3f}" if theirs is not None else "")
+            both = isinstance(ours, float) and theirs is not None
+            cells.append(f"{ours - theirs:+.3f}" if both else "")
+        if compared:
+            cells.append(label)
         lines.append("| " + " | ".join([r["job"], changed, r["benchmark"], *cells]) + " |")
     return "\n".join(lines) + "\n"
 

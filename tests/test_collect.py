@@ -28,3 +28,51 @@ def test_sweep_becomes_a_table(tmp_path):
 def test_not_a_sweep_folder_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="results.json"):
         collect(tmp_path)
+
+
+def _paper_job(root, num, choices, overrides, results):
+    _job(root, num, overrides, results)
+    runtime = {"hydra": {"runtime": {"choices": choices}}}
+    (root / str(num) / ".hydra" / "hydra.yaml").write_text(json.dumps(runtime))  # JSON is YAML
+
+
+def test_paper_values_stand_beside_ours(tmp_path):
+    sceneflow = {
+        "data": "sceneflow",
+        "model": "gwcnet_gc",
+        "icg": "full",
+        "experiment": "ablation_full",
+    }
+    ours = {"test/epe": 0.700, "test/bad3": 3.10, "test_noc/epe": 0.400, "test_occ/epe": 2.50}
+    _paper_job(
+        tmp_path, 0, sceneflow, ["+experiment=ablation_full", "icg=none"], {"sceneflow": ours}
+    )
+    _paper_job(
+        tmp_path, 1, sceneflow, ["+experiment=ablation_full", "icg=intra_soft"], {"sceneflow": ours}
+    )
+    intra = dict(sceneflow, icg="intra", experiment="decoder_intra")
+    _paper_job(
+        tmp_path, 2, intra, ["+experiment=decoder_intra", "icg.intra_layers=4"], {"sceneflow": ours}
+    )
+    _paper_job(
+        tmp_path, 3, sceneflow, ["icg.lambda_intra=10"], {"sceneflow": ours}
+    )  # not the paper's
+    synthetic = dict(sceneflow, data="synthetic")
+    _paper_job(tmp_path, 4, synthetic, ["icg=none"], {"synthetic": ours})
+    rows = collect(tmp_path)
+    assert rows[0]["paper"][0] == "Table 4, gwcnet none / Table 7"
+    assert rows[1]["paper"] == (
+        "Table 4, gwcnet intra_soft",
+        {"test/epe": 0.608, "test/bad3": 2.56},
+    )
+    assert rows[2]["paper"][0] == "Table 6, intra 4 layers"
+    assert rows[3]["paper"] is None and rows[4]["paper"] is None
+    table = markdown_table(rows, ["test/epe", "test_occ/epe"]).splitlines()
+    assert table[0] == (
+        "| job | overrides | benchmark | test/epe | test_occ/epe | paper test/epe | Δ test/epe "
+        "| paper test_occ/epe | Δ test_occ/epe | paper row |"
+    )
+    # 0.700 - 0.765 and 2.50 - 2.58 (Table 7, GwcNet baseline)
+    assert table[2].endswith("| 0.765 | -0.065 | 2.580 | -0.080 | Table 4, gwcnet none / Table 7 |")
+    assert table[4].endswith("| 0.623 | +0.077 |  |  | Table 6, intra 4 layers |")
+    assert table[6].endswith("|  |  |  |  |  |")
