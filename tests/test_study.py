@@ -20,6 +20,7 @@ from icg_lightning.study import (
     plan,
     summarise_training,
     train_command,
+    training_summary,
     write_summary,
 )
 from icg_lightning.train import build
@@ -205,12 +206,22 @@ def test_aggregate_fixture_table(tmp_path):
     for record in FIXTURE:
         (tmp_path / f"{record['arm']}_seed{record['seed']}.json").write_text(json.dumps(record))
     md, csv_path = write_summary(tmp_path, baseline="none")
-    assert md.read_text() == table
+    assert md.read_text().startswith(table)
+    assert "| none | 3 | – | – |" in md.read_text()  # the fixture has no training summary
     lines = csv_path.read_text().splitlines()
     assert lines[0].startswith(
         "benchmark,arm,metric,n,mean,std,diff_n,diff_mean,ci_low,ci_high,wins"
     )
     assert len(lines) == 1 + len(rows)
+
+
+def test_training_summary_means_over_seeds():
+    runs = [
+        {"arm": "full", "wall_s": 1800, "training": {"train/grad_ratio_intra/mean": 0.02}},
+        {"arm": "full", "wall_s": 1800, "training": {"train/grad_ratio_intra/mean": 0.04}},
+    ]
+    line = [row for row in training_summary(runs).splitlines() if row.startswith("| full")][0]
+    assert line.startswith("| full | 2 | 0.03 | – |") and line.endswith("| 1.00 |")
 
 
 def test_runs_with_different_data_streams_are_not_paired():

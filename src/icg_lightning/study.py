@@ -55,6 +55,7 @@ __all__ = [
     "pending",
     "plan",
     "summarise_training",
+    "training_summary",
     "write_summary",
 ]
 
@@ -329,6 +330,43 @@ def markdown_summary(rows: list[dict[str, Any]], baseline: str = "none") -> str:
     return "\n".join(lines)
 
 
+TRAINING_COLUMNS = (
+    ("train/grad_ratio_intra/mean", "ratio intra"),
+    ("train/grad_ratio_cross_soft/mean", "ratio soft"),
+    ("train/grad_ratio_cross_hard/mean", "ratio hard"),
+    ("train/loss_disp/last", "L_disp end"),
+    ("train/loss_intra/last", "L_intra end"),
+    ("train/loss_cross_soft/last", "L_soft end"),
+    ("train/loss_cross_hard/last", "L_hard end"),
+)
+
+
+def training_summary(records: Iterable[dict[str, Any]]) -> str:
+    """Per arm, over its seeds: the mean gradient ratios and the losses of the last 100 steps.
+
+    Also the CPU time: the runs' summed wall time in hours.
+    """
+    by_arm: dict[str, list[dict[str, Any]]] = {}
+    for r in records:
+        by_arm.setdefault(r["arm"], []).append(r)
+    header = ["arm", "runs", *(title for _, title in TRAINING_COLUMNS), "wall h"]
+    lines = [
+        "**training** (means over seeds; ratios: mean over the run of",
+        "`train/grad_ratio_<term>`, logged every 50 steps)",
+        "",
+    ]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for arm, runs in by_arm.items():
+        cells = []
+        for key, _ in TRAINING_COLUMNS:
+            values = [r.get("training", {}).get(key) for r in runs]
+            values = [v for v in values if v is not None]
+            cells.append(f"{np.mean(values):.4g}" if values else "–")
+        hours = sum(float(r.get("wall_s", 0.0)) for r in runs) / 3600
+        lines.append("| " + " | ".join([arm, str(len(runs)), *cells, f"{hours:.2f}"]) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def write_summary(results_dir: str | Path, baseline: str = "none") -> tuple[Path, Path] | None:
     """Aggregate every ``*_seed*.json`` of ``results_dir`` into ``summary.md`` / ``summary.csv``."""
     results_dir = Path(results_dir)
@@ -338,7 +376,7 @@ def write_summary(results_dir: str | Path, baseline: str = "none") -> tuple[Path
         return None
     rows = aggregate(records, baseline)
     md, table = results_dir / "summary.md", results_dir / "summary.csv"
-    md.write_text(markdown_summary(rows, baseline))
+    md.write_text(markdown_summary(rows, baseline) + "\n" + training_summary(records))
     fields = [
         "benchmark",
         "arm",
