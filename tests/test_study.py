@@ -350,3 +350,43 @@ def test_pinned_losses_of_every_study_arm(arm, tmp_path, data_dir, motorcycle_ba
     assert got.keys() == PINNED_LOSSES[arm].keys()
     for name, value in PINNED_LOSSES[arm].items():
         assert got[name] == pytest.approx(value, rel=2e-4, abs=1e-6), (arm, name, got)
+
+
+# The data stream of the study's seed 0 (first batch: sample ids and crop offsets), recorded by
+# the run in experiments/results/study/none_seed0.json. With the pinned losses above, this is
+# what a later sitting checks before it adds runs to the committed ones (slow: it generates the
+# study's 400 training pairs).
+PINNED_STREAM_SEED0 = {
+    "id": [
+        "FlyingThings3D/TRAIN/A/0016/0013",
+        "FlyingThings3D/TRAIN/A/0016/0015",
+        "FlyingThings3D/TRAIN/A/0001/0014",
+        "FlyingThings3D/TRAIN/A/0037/0013",
+    ],
+    "crop": [[26, 27], [29, 22], [12, 21], [4, 41]],
+}
+
+
+@pytest.mark.slow
+def test_pinned_data_stream_of_the_study(tmp_path):
+    import functools
+
+    from lightning.fabric.utilities.seed import pl_worker_init_function
+
+    cfg_study = OmegaConf.create(OmegaConf.to_container(STUDY, resolve=False))
+    with open_dict(cfg_study):
+        cfg_study.paths = {
+            "data_dir": str(tmp_path / "data"),
+            "log_dir": str(tmp_path),
+            "work_dir": ".",
+        }
+    common = list(OmegaConf.to_container(cfg_study.common, resolve=True))
+    cfg = compose_config("train", [*common, "icg=none", "seed=0"], tmp_path, tmp_path / "data")
+    datamodule, _ = build(cfg)
+    datamodule.prepare_data()
+    datamodule.setup("fit")
+    loader = datamodule.train_dataloader()
+    loader.worker_init_fn = functools.partial(pl_worker_init_function, rank=0)  # as Lightning does
+    batch = next(iter(loader))
+    assert [str(i) for i in batch["meta"]["id"]] == PINNED_STREAM_SEED0["id"]
+    assert batch["meta"]["crop"].tolist() == PINNED_STREAM_SEED0["crop"]

@@ -17,6 +17,10 @@ curves. A run whose JSON exists is skipped. After the runs, :func:`aggregate` wr
 ``summary.md`` and ``summary.csv``: per arm and benchmark the mean and standard deviation of each
 metric, and against the baseline the mean paired difference, its 95 % confidence interval
 (Student's t over the seeds both arms have) and the number of seeds on which the arm is better.
+
+Continuing the study at a later revision is valid when ``tests/test_study.py`` still passes its
+two pins: each arm's losses on a fixed batch, and (``make test-full``) the data stream of seed
+0. Runs of one seed whose recorded streams differ are never paired (:func:`aggregate`).
 """
 
 from __future__ import annotations
