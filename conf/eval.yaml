@@ -23,3 +23,6 @@ ckpt_path: ???
 benchmarks: null
 eval_max_disp: 192
 eval_pad_multiple: 32
+# pictures of the first N test samples of each benchmark, and report.md (0: neither). With a
+# checkpoint of an ICG run, also the teacher's and the student's interest maps and the matches.
+pictures: 2

@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 import torch
 from omegaconf import OmegaConf, open_dict
-from skimage import data as skdata
 
 from conftest import TINY_SYNTHETIC, compose_config
+from helpers import make_motorcycle_batch
 from icg_lightning.study import (
     aggregate,
     markdown_summary,
@@ -82,25 +82,6 @@ def test_training_stream_ignores_the_global_generator(tmp_path, data_dir):
 @pytest.fixture(scope="module")
 def motorcycle_batch():
     return make_motorcycle_batch()
-
-
-def make_motorcycle_batch():
-    """Two 128x256 crops of the real Motorcycle pair with its ground truth (no augmentation)."""
-    left, right, disp = skdata.stereo_motorcycle()
-
-    def planes(image):
-        return torch.from_numpy(image).permute(2, 0, 1).float() / 255
-
-    disp = torch.from_numpy(disp.astype("float32"))[None]
-    crops = [(100, 300), (250, 420)]
-    batch = {
-        "left": torch.stack([planes(left)[:, t : t + 128, x : x + 256] for t, x in crops]),
-        "right": torch.stack([planes(right)[:, t : t + 128, x : x + 256] for t, x in crops]),
-        "disp": torch.stack([disp[:, t : t + 128, x : x + 256] for t, x in crops]),
-    }
-    batch["disp"] = torch.nan_to_num(batch["disp"], nan=0.0, posinf=0.0)
-    batch["valid"] = (batch["disp"] > 0) & (batch["disp"] < 192)
-    return batch
 
 
 def test_logged_gradient_ratio_equals_separate_backward(tmp_path, data_dir, motorcycle_batch):

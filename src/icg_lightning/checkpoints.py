@@ -18,7 +18,13 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
-__all__ = ["CheckpointError", "load_checkpoint", "network_state_dict", "build_network"]
+__all__ = [
+    "CheckpointError",
+    "load_checkpoint",
+    "network_state_dict",
+    "build_network",
+    "build_icg_heads",
+]
 
 
 class CheckpointError(ValueError):
@@ -77,3 +83,54 @@ def build_network(ckpt: dict[str, Any], model_cfg: DictConfig | dict | None = No
             f"another model? give its architecture with model=NAME)"
         ) from error
     return net.eval()
+
+
+def _run_config(ckpt_path: Path | None) -> DictConfig | None:
+    """The config of the run that wrote ``ckpt_path``: its ``config_resolved.yaml`` or
+    ``.hydra/config.yaml``, found in the checkpoint's folder or up to three folders above
+    (``<run>/checkpoints/last.ckpt``, ``<run>/csv/checkpoints/...``)."""
+    if ckpt_path is None:
+        return None
+    for folder in list(Path(ckpt_path).resolve().parents)[:4]:
+        for name in ("config_resolved.yaml", ".hydra/config.yaml"):
+            if (folder / name).is_file():
+                return OmegaConf.load(folder / name)
+    return None
+
+
+def build_icg_heads(
+    ckpt: dict[str, Any], net: nn.Module, ckpt_path: str | Path | None = None
+) -> tuple[nn.Module | None, nn.Module | None, str]:
+    """The trained ICG heads and the teacher of a training checkpoint, to draw what they learned.
+
+    Inference never needs them; ``eval`` uses them for its pictures. The heads' and teacher's
+    configs come from the checkpoint (``icg_config`` / ``teacher_config``, written by ``train``)
+    or, for a checkpoint written before those keys existed, from its run folder's config. The
+    heads' weights are the checkpoint's ``icg.*``, loaded strictly.
+
+    Returns:
+        ``(icg, teacher, "")``, or ``(None, None, why)`` when the checkpoint has no ICG heads
+        (an ``icg=none`` run, an exported network) or their configs cannot be found.
+    """
+    state = {k[len("icg.") :]: v for k, v in ckpt["state_dict"].items() if k.startswith("icg.")}
+    if not state:
+        return None, None, "the checkpoint holds no ICG heads (icg=none, or an exported network)"
+    icg_cfg, teacher_cfg = ckpt.get("icg_config"), ckpt.get("teacher_config")
+    if icg_cfg is None or teacher_cfg is None:
+        run_cfg = _run_config(Path(ckpt_path) if ckpt_path is not None else None)
+        if run_cfg is None or run_cfg.get("icg") is None or run_cfg.get("teacher") is None:
+            return None, None, "no icg / teacher config in the checkpoint or its run folder"
+        icg_cfg = OmegaConf.to_container(run_cfg.icg, resolve=True)
+        teacher_cfg = OmegaConf.to_container(run_cfg.teacher, resolve=True)
+    icg = hydra.utils.instantiate(OmegaConf.create(icg_cfg))
+    if not isinstance(icg, nn.Module):  # a partial waiting for the network's feature shape
+        icg = icg(feature_channels=net.feature_channels, feature_stride=net.feature_stride)
+    try:
+        icg.load_state_dict(state, strict=True)
+    except RuntimeError as error:
+        first = str(error).strip().splitlines()[0]
+        raise CheckpointError(
+            f"the checkpoint's ICG heads do not fit their config: {first}"
+        ) from error
+    teacher = hydra.utils.instantiate(OmegaConf.create(teacher_cfg))
+    return icg.eval(), teacher, ""

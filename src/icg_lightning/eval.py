@@ -4,7 +4,10 @@
     python -m icg_lightning.eval ckpt_path=PATH benchmarks=[kitti12,kitti15,middlebury_h]
 
 Only ``net`` runs (no teacher, no ICG heads): exactly the baseline's inference cost. Prints the
-metrics table and writes ``results.json`` and ``results.md`` into the run folder.
+metrics table and writes ``results.json`` and ``results.md`` into the run folder, then pictures
+of the first ``pictures`` samples of each benchmark and ``report.md`` (:mod:`icg_lightning.report`).
+The pictures of what the ICG heads learned (interest maps, matches) are drawn only when the
+checkpoint holds the heads; they run the heads and the teacher, after the metrics.
 
 Several processes (``trainer=ddp``, or ``trainer.devices=2 trainer.strategy=ddp``) split each
 benchmark between them and give the single-process figures (each sample is counted once, see
@@ -21,8 +24,9 @@ import lightning.pytorch as pl
 from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig
 
-from icg_lightning.checkpoints import build_network, load_checkpoint
+from icg_lightning.checkpoints import build_icg_heads, build_network, load_checkpoint
 from icg_lightning.module import StereoLitModule
+from icg_lightning.report import write_pictures, write_report
 from icg_lightning.utils import (
     benchmark_config,
     data_option_name,
@@ -45,21 +49,40 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
         pl.seed_everything(cfg.seed, workers=True)
     ckpt = load_checkpoint(cfg.ckpt_path)
     net = build_network(ckpt, cfg.get("model"))
+    count = int(cfg.get("pictures") or 0)
+    icg, teacher, why = build_icg_heads(ckpt, net, cfg.ckpt_path) if count else (None, None, "")
+    if count and icg is None:
+        log.info("no pictures of the ICG heads: %s", why)
+    # the metrics run `net` alone: test_step never calls the heads or the teacher
     module = StereoLitModule(
-        net, eval_max_disp=cfg.eval_max_disp, eval_pad_multiple=cfg.eval_pad_multiple
+        net,
+        teacher=teacher,
+        icg=icg,
+        eval_max_disp=cfg.eval_max_disp,
+        eval_pad_multiple=cfg.eval_pad_multiple,
     )
     names = list(cfg.benchmarks) if cfg.get("benchmarks") else [None]
     results: dict[str, dict[str, float]] = {}
+    datamodules = {}
     for name in names:
         data_cfg = cfg.data if name is None else benchmark_config(cfg, name)
-        metrics, _ = evaluate_benchmark(
+        metrics, datamodule = evaluate_benchmark(
             module, data_cfg, eval_trainer_kwargs(cfg, distributed=True)
         )
         results[name or data_option_name()] = metrics
+        datamodules[name or data_option_name()] = datamodule
     if rank_zero_only.rank != 0:
         # under DDP every rank runs this function and holds the same (gathered) figures
         return results
-    write_results(results, cfg.paths.output_dir)
+    out_dir = cfg.paths.output_dir
+    write_results(results, out_dir)
+    if count:
+        pictures = {
+            name: write_pictures(module, dm, f"{out_dir}/pictures/{name}", count)
+            for name, dm in datamodules.items()
+        }
+        note = f"No pictures of the ICG heads: {why}." if icg is None else ""
+        write_report(results, pictures, out_dir, cfg.ckpt_path, note)
     for name, r in results.items():
         cells = ", ".join(f"{k} {v:.3f}" for k, v in sorted(r.items()))
         print(f"{name}: {cells}")  # noqa: T201 - the command's output is this table

@@ -26,14 +26,16 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import lightning.pytorch as pl
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.utils.data import IterableDataset
 
+from icg_lightning.icg.losses import mutual_matches
 from icg_lightning.metrics import DisparityMetrics
 from icg_lightning.models import unary_features
 from icg_lightning.padding import pad_to_multiple, unpad
-from icg_lightning.viz import disparity_image, error_image
+from icg_lightning.viz import disparity_image, error_image, interest_image, matches_image
 
 log = logging.getLogger(__name__)
 
@@ -129,6 +131,9 @@ class StereoLitModule(pl.LightningModule):
         self.grad_ratio_every_n_steps = grad_ratio_every_n_steps
         # The resolved model config, stored in checkpoints so eval/export rebuild the bare net.
         self.model_config: dict | None = None
+        # The resolved ICG and teacher configs, stored too: `eval` draws what the heads learned.
+        self.icg_config: dict | None = None
+        self.teacher_config: dict | None = None
         # The first training batches' sample ids and crop offsets: a fingerprint of the data
         # stream, so runs that claim to be paired can prove it (icg_lightning.study).
         self.stream_record: list[dict[str, Any]] = []
@@ -161,7 +166,7 @@ class StereoLitModule(pl.LightningModule):
             ``(losses, stats, out)``: ``losses`` has ``total``, ``disp`` and each enabled ICG term
             (unweighted); ``stats`` the ICG heads' detached counters; ``out`` the network output
             plus ``unary_l`` / ``unary_r``, the unary features ``[B,C,H/4,W/4]`` the heads read
-            (for :meth:`gradient_ratios`).
+            (for :meth:`gradient_ratios`), and with ICG ``teacher``, the teacher's output.
         """
         left, right = batch["left"], batch["right"]
         feats_l, feats_r = self.net.features(left, right)
@@ -173,6 +178,7 @@ class StereoLitModule(pl.LightningModule):
         if self.icg is not None:
             teacher_out = self.run_teacher(left, right) if self.icg.needs_teacher else None
             icg_losses, stats = self.icg(out["unary_l"], out["unary_r"], teacher_out, batch)
+            out["teacher"] = teacher_out
             for name, value in icg_losses.items():
                 losses[name] = value
                 total = total + self.icg.weights[name] * value
@@ -242,7 +248,7 @@ class StereoLitModule(pl.LightningModule):
         self.log("train/epe", epe, prog_bar=True, batch_size=bs)
         every = self.image_log_every_n_steps
         if every and self.global_step % every == 0:
-            self._log_images("train", batch, out["disp"].detach())
+            self._log_images("train", batch, out["disp"].detach(), out)
         return losses["total"]
 
     # ------------------------------------------------------------------ evaluation
@@ -432,8 +438,9 @@ class StereoLitModule(pl.LightningModule):
 
     # ------------------------------------------------------------------ checkpoints & logging
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        if self.model_config is not None:
-            checkpoint["model_config"] = self.model_config
+        for key in ("model_config", "icg_config", "teacher_config"):
+            if getattr(self, key) is not None:
+                checkpoint[key] = getattr(self, key)
         # a resumed run keeps the fingerprint of the stream from its first step
         checkpoint["stream_record"] = list(self.stream_record)
 
@@ -441,10 +448,76 @@ class StereoLitModule(pl.LightningModule):
         self.model_config = checkpoint.get("model_config", self.model_config)
         self.stream_record = list(checkpoint.get("stream_record", self.stream_record))
 
-    def _log_images(self, stage: str, batch: dict[str, Any], pred: Tensor) -> None:
+    # ------------------------------------------------------------------ pictures
+    @torch.no_grad()
+    def icg_pictures(
+        self,
+        batch: Mapping[str, Any],
+        index: int = 0,
+        out: Mapping[str, Any] | None = None,
+    ) -> dict[str, np.ndarray]:
+        """What the ICG heads learned, drawn for sample ``index`` of ``batch``.
+
+        Args:
+            batch: a batch with ``left``, ``right`` and, for the matches' GT colours, ``disp``
+                and ``valid``.
+            index: the sample drawn.
+            out: a training step's :meth:`compute_losses` output: its unary features and
+                teacher output are reused, so no network runs again (a second training-mode
+                forward would update the BatchNorm statistics). ``None`` (validation, ``eval``):
+                the network and the teacher run on the sample, cropped to the largest top-left
+                window whose sides are multiples of ``eval_pad_multiple`` (the network's stride
+                constraint; padding would put keypoints on replicated pixels).
+
+        Returns:
+            ``{}`` without ICG heads; else ``interest`` (:func:`~icg_lightning.viz.interest_image`
+            of the left view: teacher target | student probability, ``[H,2W,3]``) when the
+            intra head exists and ``matches`` (:func:`~icg_lightning.viz.matches_image`,
+            ``[2H,W,3]``) when the cross head exists.
+        """
+        if self.icg is None or not self.icg.needs_teacher:
+            return {}
+        sample = _one_sample(batch, index)
+        if out is not None:
+            unary_l, unary_r = out["unary_l"][index : index + 1], out["unary_r"][index : index + 1]
+            teacher_out = {
+                k: v[index : index + 1] for k, v in out["teacher"].items() if v is not None
+            }
+        else:
+            m = max(self.eval_pad_multiple, 1)
+            h, w = sample["left"].shape[-2:]
+            h, w = h - h % m, w - w % m
+            if h == 0 or w == 0:
+                return {}
+            sample = {
+                k: v[..., :h, :w] if isinstance(v, Tensor) and v.ndim == 4 else v
+                for k, v in sample.items()
+            }
+            feats_l, feats_r = self.net.features(sample["left"], sample["right"])
+            unary_l, unary_r = unary_features(feats_l), unary_features(feats_r)
+            teacher_out = self.run_teacher(sample["left"], sample["right"])
+        seen = self.icg.inspect(unary_l, unary_r, teacher_out, sample)
+        pictures: dict[str, np.ndarray] = {}
+        if "interest_prob_l" in seen:
+            pictures["interest"] = interest_image(
+                sample["left"][0], seen["interest_target_l"][0, 0], seen["interest_prob_l"][0, 0]
+            )
+        if "log_assignment" in seen:
+            pictures["matches"] = _draw_matches(sample, seen)
+        return pictures
+
+    def _log_images(
+        self,
+        stage: str,
+        batch: dict[str, Any],
+        pred: Tensor,
+        out: Mapping[str, Any] | None = None,
+    ) -> None:
         experiment = getattr(self.logger, "experiment", None)
         if experiment is None or not hasattr(experiment, "add_image"):
             return
+        for name, picture in self.icg_pictures(batch, 0, out).items():
+            experiment.add_image(f"{stage}/{name}", picture, self.global_step, dataformats="HWC")
         gt, valid = batch["disp"][0, 0], batch["valid"][0, 0]
         vmax = float(gt[valid].max()) if valid.any() else float(pred[0].max())
         step = self.global_step
@@ -458,3 +531,45 @@ class StereoLitModule(pl.LightningModule):
         experiment.add_image(
             f"{stage}/error", error_image(pred[0, 0], gt, valid), step, dataformats="HWC"
         )
+
+
+def _one_sample(batch: Mapping[str, Any], index: int) -> dict[str, Any]:
+    """Sample ``index`` of a batch as a batch of one: tensors and ``meta`` tensors sliced."""
+    sample: dict[str, Any] = {}
+    for key, value in batch.items():
+        if isinstance(value, Tensor) and value.ndim > 0:
+            sample[key] = value[index : index + 1]
+        elif key == "meta" and isinstance(value, Mapping):
+            sample[key] = {
+                k: v[index : index + 1] if isinstance(v, Tensor) and v.ndim > 0 else v
+                for k, v in value.items()
+            }
+        else:
+            sample[key] = value
+    return sample
+
+
+def _draw_matches(sample: Mapping[str, Any], seen: Mapping[str, Tensor]) -> np.ndarray:
+    """The student's mutual-argmax matches of image 0, coloured by the GT (1 / 0 / -1 status)."""
+    mask_l, mask_r = seen["kp_mask_l"][:1], seen["kp_mask_r"][:1]
+    best_col, matched = mutual_matches(seen["log_assignment"][:1], mask_l, mask_r)
+    real_l, real_r = mask_l[0].nonzero()[:, 0], mask_r[0].nonzero()[:, 0]
+    # slot index -> position among the real keypoints (what matches_image indexes)
+    rank_r = torch.full((mask_r.shape[1] + 1,), -1, dtype=torch.long)
+    rank_r[real_r.cpu()] = torch.arange(len(real_r))
+    gt = seen["gt"][0].cpu()
+    rows = matched[0].nonzero()[:, 0].cpu()
+    cols = best_col[0].cpu()[rows]
+    labelled = gt[rows, :].any(dim=1)
+    status = torch.where(labelled, gt[rows, cols].long(), torch.full_like(rows, -1))
+    rank_l = torch.full((mask_l.shape[1],), -1, dtype=torch.long)
+    rank_l[real_l.cpu()] = torch.arange(len(real_l))
+    pairs = torch.stack([rank_l[rows], rank_r[cols]], dim=1)
+    return matches_image(
+        sample["left"][0],
+        sample["right"][0],
+        seen["keypoints_l"][0][real_l],
+        seen["keypoints_r"][0][real_r],
+        pairs,
+        status,
+    )

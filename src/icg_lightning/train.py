@@ -76,6 +76,10 @@ def build(cfg: DictConfig) -> tuple[pl.LightningDataModule, pl.LightningModule]:
             cfg.module.teacher = None
     module: pl.LightningModule = hydra.utils.instantiate(cfg.module, net=net)
     module.model_config = OmegaConf.to_container(cfg.model, resolve=True)
+    if module.icg is not None and module.teacher is not None:
+        # so that `eval` can rebuild the heads and the teacher to draw what the heads learned
+        module.icg_config = OmegaConf.to_container(cfg.icg, resolve=True)
+        module.teacher_config = OmegaConf.to_container(cfg.teacher, resolve=True)
     if cfg.get("init_from"):
         weights = network_state_dict(load_checkpoint(cfg.init_from))
         module.net.load_state_dict(weights, strict=True)

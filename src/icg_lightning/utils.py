@@ -21,7 +21,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from icg_lightning.data.io import write_image, write_pfm
-from icg_lightning.viz import disparity_image, error_image, side_by_side
+from icg_lightning.viz import disparity_panel
 
 log = logging.getLogger(__name__)
 
@@ -263,14 +263,7 @@ def save_prediction_picture(
     with torch.no_grad():
         pred = module.predict_disparity(batch["left"].to(device), batch["right"].to(device))
     pred = pred[0, 0].cpu()
-    gt, valid = batch["disp"][0, 0], batch["valid"][0, 0]
-    vmax = float(gt[valid].max()) if valid.any() else float(pred.max())
-    picture = side_by_side(
-        batch["left"][0],
-        disparity_image(gt, vmax, valid),
-        disparity_image(pred, vmax),
-        error_image(pred, gt, valid),
-    )
+    picture = disparity_panel(batch["left"][0], pred, batch["disp"][0, 0], batch["valid"][0, 0])
     out_path = Path(out_path)
     write_image(out_path, picture)
     write_pfm(out_path.with_suffix(".pfm"), pred.numpy().astype(np.float32))

@@ -209,20 +209,7 @@ class ICG(nn.Module):
                 teacher_out.get("scores_l"),
                 teacher_out.get("scores_r"),
             )
-            with torch.no_grad():
-                target = batched_ground_truth(
-                    kpts_l,
-                    kpts_r,
-                    mask_l,
-                    mask_r,
-                    batch["disp"],
-                    batch["valid"],
-                    batch.get("occ"),
-                    match_tol=self.match_tol,
-                    unmatched_tol=self.unmatched_tol,
-                    dense=self.dense_gt,
-                    right_shift_y=(batch.get("meta") or {}).get("right_shift_y"),
-                )
+            target = self.ground_truth(teacher_out, batch)
             if "cross_soft" in self.weights:
                 reference = teacher_out["assignment"]
                 losses["cross_soft"] = cross_soft_loss(log_p, reference, mask_l, mask_r)
@@ -232,6 +219,76 @@ class ICG(nn.Module):
                 self._match_stats(log_p, teacher_out["assignment"], target, mask_l, mask_r)
             )
         return losses, stats
+
+    @torch.no_grad()
+    def ground_truth(self, teacher_out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> Tensor:
+        """The GT assignment (bool ``[B, K+1, N+1]``) of the teacher's keypoints, from ``batch``'s
+        disparity (:func:`~icg_lightning.icg.matching.batched_ground_truth`)."""
+        return batched_ground_truth(
+            teacher_out["keypoints_l"],
+            teacher_out["keypoints_r"],
+            teacher_out["kp_mask_l"].bool(),
+            teacher_out["kp_mask_r"].bool(),
+            batch["disp"],
+            batch["valid"],
+            batch.get("occ"),
+            match_tol=self.match_tol,
+            unmatched_tol=self.unmatched_tol,
+            dense=self.dense_gt,
+            right_shift_y=(batch.get("meta") or {}).get("right_shift_y"),
+        )
+
+    @torch.no_grad()
+    def inspect(
+        self,
+        feats_l: Tensor | Mapping[str, Tensor],
+        feats_r: Tensor | Mapping[str, Tensor],
+        teacher_out: Mapping[str, Tensor],
+        batch: Mapping[str, Any],
+    ) -> dict[str, Tensor]:
+        """What the heads predict, for pictures: no loss, no gradient, the heads in eval mode.
+
+        Eval mode, so that looking changes nothing: the intra decoder's BatchNorm statistics
+        are not updated and the training run goes on exactly as without the pictures.
+
+        Returns (only the keys of the enabled heads):
+            ``interest_target_l/r`` ``[B,1,H,W]``, the ``L_intra`` target (``intra_target``);
+            ``interest_prob_l/r`` ``[B,1,H,W]``, the student's interest probability;
+            ``keypoints_l/r`` ``[B,K,2]``, ``kp_mask_l/r`` ``[B,K]`` bool (padding trimmed);
+            ``log_assignment`` ``[B,K+1,N+1]``, the student's ``log P'``; ``gt`` the GT
+            assignment (bool, same shape).
+        """
+        f_l, f_r = unary_features(feats_l), unary_features(feats_r)
+        was_training = self.training
+        self.eval()
+        try:
+            out: dict[str, Tensor] = {}
+            if self.intra is not None:
+                target_l, target_r = self.intra_targets(teacher_out)
+                out["interest_target_l"], out["interest_target_r"] = target_l, target_r
+                out["interest_prob_l"] = torch.sigmoid(self.intra(f_l).float())
+                out["interest_prob_r"] = torch.sigmoid(self.intra(f_r).float())
+            if self.cross is not None:
+                trimmed = trim_keypoint_padding(teacher_out)
+                for key in ("keypoints_l", "keypoints_r"):
+                    out[key] = trimmed[key]
+                for key in ("kp_mask_l", "kp_mask_r"):
+                    out[key] = trimmed[key].bool()
+                out["log_assignment"] = self.cross(
+                    f_l,
+                    f_r,
+                    out["keypoints_l"],
+                    out["keypoints_r"],
+                    out["kp_mask_l"],
+                    out["kp_mask_r"],
+                    self.feature_stride,
+                    trimmed.get("scores_l"),
+                    trimmed.get("scores_r"),
+                ).float()
+                out["gt"] = self.ground_truth(trimmed, batch)
+            return out
+        finally:
+            self.train(was_training)
 
     def intra_targets(self, teacher_out: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """The ``L_intra`` targets ``[B,1,H,W]`` of both views, as ``intra_target`` says."""

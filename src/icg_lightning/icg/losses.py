@@ -17,7 +17,7 @@ from torch import Tensor
 
 from .assignment import pair_mask
 
-__all__ = ["cross_hard_loss", "cross_soft_loss", "match_precision"]
+__all__ = ["cross_hard_loss", "cross_soft_loss", "match_precision", "mutual_matches"]
 
 _FILL = -1.0e4
 
@@ -92,6 +92,32 @@ def cross_hard_loss(log_p: Tensor, target: Tensor) -> Tensor:
 
 
 @torch.no_grad()
+def mutual_matches(assignment: Tensor, mask_l: Tensor, mask_r: Tensor) -> tuple[Tensor, Tensor]:
+    """The mutual-argmax matches of an assignment.
+
+    Left keypoint ``i`` is matched to right keypoint ``j`` when ``j`` is the argmax of row ``i``
+    (dustbin included), ``j`` is a real column, and ``i`` is the argmax of column ``j`` (dustbin
+    row included).
+
+    Args:
+        assignment: ``[B, K+1, N+1]`` probabilities or log probabilities (only argmaxes used).
+        mask_l, mask_r: ``[B, K]``, ``[B, N]`` bool, False on padding.
+
+    Returns:
+        ``(best_col, matched)``: ``best_col`` ``[B, K]`` long, the argmax column of each left row
+        (``N`` = dustbin); ``matched`` ``[B, K]`` bool, True where ``(i, best_col[i])`` is a
+        mutual match of a real left keypoint.
+    """
+    valid = pair_mask(mask_l, mask_r)
+    scores = torch.where(valid, assignment.float(), float("-inf"))
+    k, n = mask_l.shape[1], mask_r.shape[1]
+    best_col = scores[:, :k, :].argmax(dim=2)  # [B, K], n = dustbin
+    best_row = scores[:, :, :n].argmax(dim=1)  # [B, N], k = dustbin
+    padded_rows = torch.cat([best_row, best_row.new_full((best_row.shape[0], 1), -1)], dim=1)
+    mutual = padded_rows.gather(1, best_col) == torch.arange(k, device=scores.device)
+    return best_col, mask_l & (best_col < n) & mutual
+
+
 def match_precision(
     assignment: Tensor, target: Tensor, mask_l: Tensor, mask_r: Tensor
 ) -> tuple[Tensor, Tensor]:
@@ -111,15 +137,10 @@ def match_precision(
         ``(precision, recall)`` 0-dim float tensors; precision is correct / predicted (0 when
         nothing is predicted), recall is correct / GT matches (0 when there are none).
     """
-    valid = pair_mask(mask_l, mask_r)
-    scores = torch.where(valid, assignment.float(), float("-inf"))
     k, n = mask_l.shape[1], mask_r.shape[1]
-    best_col = scores[:, :k, :].argmax(dim=2)  # [B, K], n = dustbin
-    best_row = scores[:, :, :n].argmax(dim=1)  # [B, N], k = dustbin
-    padded_rows = torch.cat([best_row, best_row.new_full((best_row.shape[0], 1), -1)], dim=1)
-    mutual = padded_rows.gather(1, best_col) == torch.arange(k, device=scores.device)
+    best_col, matched = mutual_matches(assignment, mask_l, mask_r)
     labelled = target[:, :k, :].any(dim=2)
-    predicted = mask_l & (best_col < n) & mutual & labelled
+    predicted = matched & labelled
     hit = target[:, :k, :].gather(2, best_col[..., None])[..., 0]
     correct = (predicted & hit).sum().float()
     precision = correct / predicted.sum().clamp(min=1)
