@@ -217,3 +217,43 @@ def test_icg_without_teacher_is_a_clear_error(tmp_path):
     cfg = compose_config("train", ["teacher=none", "icg=full"], tmp_path)
     with pytest.raises(Exception, match="need a teacher"):
         hydra.utils.instantiate(cfg.module)
+
+
+def _composed(tmp_path, group: str, name: str) -> dict:
+    cfg = compose_config("train", [f"{group}={name}"], tmp_path)
+    return OmegaConf.to_container(cfg[group], resolve=True)
+
+
+@pytest.mark.parametrize(
+    ("group", "name", "base", "changes"),
+    [
+        ("icg", "intra", "full", {"lambda_cross_soft": 0.0, "lambda_cross_hard": 0.0}),
+        ("icg", "intra_soft", "full", {"lambda_cross_hard": 0.0}),
+        ("icg", "balanced", "full", {"lambda_intra": 660.0}),
+    ],
+)
+def test_icg_variants_are_full_plus_their_diff(tmp_path, group, name, base, changes):
+    assert _composed(tmp_path, group, name) == {**_composed(tmp_path, group, base), **changes}
+
+
+@pytest.mark.parametrize(
+    ("name", "base", "transform"),
+    [
+        ("sceneflow_igev", "sceneflow", "icg_lightning.data.augment.IGEVAugment"),
+        ("kitti_mix_igev", "kitti_mix", "icg_lightning.data.augment.IGEVSparseAugment"),
+    ],
+)
+def test_igev_data_recipes_are_their_base_plus_the_augmentor(tmp_path, name, base, transform):
+    variant, plain = _composed(tmp_path, "data", name), _composed(tmp_path, "data", base)
+    assert plain["train_dataset"]["transform"] == {
+        "_target_": "icg_lightning.data.transforms.RandomCrop",
+        "height": 256,
+        "width": 512,
+    }
+    assert variant["train_dataset"].pop("transform") == {
+        "_target_": transform,
+        "crop_size": [320, 736],
+    }
+    plain["train_dataset"].pop("transform")
+    assert variant == {**plain, "batch_size": 8}
+    assert plain["batch_size"] == 16

@@ -6,11 +6,13 @@
 # 2015: D1-bg / D1-fg / D1-all % on all and noc pixels). Locally: train = both training folders
 # minus GwcNet's validation frames (2012: 180-193, 2015: 20 frames), val and test = those held-out
 # frames, one loader per year (EPE and >3px / D1 logged per loader).
-# Augmentation: GwcNet's random 256x512 crop, batch 16 (per device with DDP).
-# IGEV-Stereo's recipe instead (its sparse augmentor, see data/augment.py):
-#   '~data.train_dataset.transform' \
-#   '+data.train_dataset.transform={_target_: icg_lightning.data.augment.IGEVSparseAugment,
-#   crop_size: [320, 736]}'   (one argument; or set the whole node in an experiment file)
+# Augmentation: GwcNet's random 256x512 crop, batch 16 (per device with DDP); IGEV-Stereo's
+# recipe is data=kitti_mix_igev.
+defaults:
+  # the training augmentation: an option of data/transform (random_crop, igev_dense, igev_sparse)
+  - transform@train_dataset.transform: random_crop
+  - _self_
+
 _target_: icg_lightning.data.datamodule.StereoDataModule
 root: ${paths.data_dir}
 prepare: null
@@ -22,10 +24,6 @@ train_dataset:
   kitti12_dir: kitti12
   kitti15_dir: kitti15
   val_ids: gwcnet
-  transform:
-    _target_: icg_lightning.data.transforms.RandomCrop
-    height: 256
-    width: 512
 
 val_dataset:
   kitti12:

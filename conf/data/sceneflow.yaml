@@ -4,6 +4,11 @@
 # batch size 16 in total (the default of GwcNet's main.py, which its sceneflow.sh keeps; split it
 # over devices: with DDP batch_size is per device, e.g. 2 per GPU on 8 GPUs).
 # Evaluation counts pixels with 0 < gt < 192 (max_disp_valid).
+defaults:
+  # the training augmentation: an option of data/transform (random_crop, igev_dense, igev_sparse)
+  - transform@train_dataset.transform: random_crop
+  - _self_
+
 _target_: icg_lightning.data.datamodule.StereoDataModule
 root: ${paths.data_dir}/sceneflow
 prepare: null
@@ -15,10 +20,6 @@ train_dataset:
   subsets: [FlyingThings3D, Monkaa, Driving]
   render_pass: finalpass
   max_disp_valid: 192
-  transform:
-    _target_: icg_lightning.data.transforms.RandomCrop
-    height: 256
-    width: 512
 
 val_dataset:
   _target_: icg_lightning.data.sceneflow.SceneFlowDataset

@@ -1,46 +1,9 @@
-# SceneFlow with IGEV-Stereo's training recipe (the data option of +experiment=sceneflow_igev).
-# Same layout and test protocol as sceneflow.yaml; training augmentation is IGEV's dense augmentor
-# (crop 320x736, scale/stretch, colour jitter, right-image eraser, y jitter) and batch 8.
-# Real SceneFlow (FlyingThings3D + Monkaa + Driving finalpass, 35,454 train / 4,370 test pairs)
-# as the archives unpack: root/{FlyingThings3D,Monkaa,Driving}/{frames_finalpass,disparity}/...
-# Evaluation counts pixels with 0 < gt < 192 (max_disp_valid).
-_target_: icg_lightning.data.datamodule.StereoDataModule
-root: ${paths.data_dir}/sceneflow
-prepare: null
-
-train_dataset:
-  _target_: icg_lightning.data.sceneflow.SceneFlowDataset
-  _partial_: true
-  split: train
-  subsets: [FlyingThings3D, Monkaa, Driving]
-  render_pass: finalpass
-  max_disp_valid: 192
-  transform:
-    _target_: icg_lightning.data.augment.IGEVAugment
-    crop_size: [320, 736]
-
-val_dataset:
-  _target_: icg_lightning.data.sceneflow.SceneFlowDataset
-  _partial_: true
-  split: test
-  subsets: [FlyingThings3D]
-  render_pass: finalpass
-  max_disp_valid: 192
-
-test_dataset: ${.val_dataset}
-
-# Bad files. verify (true|false|auto): at set-up, open every file once and check its header
-# (PNG signature/size/end, PFM header against the file's length, KITTI disparities 16-bit gray)
-# and report ALL bad files in one error; auto = datasets with fewer than 10,000 files.
-# (auto: off here, 141,816 train / 17,480 test files; true reads them all, minutes)
-# Missing files are reported at set-up whatever verify says.
-verify: auto
-# on_error (raise|skip): a file that fails when a TRAINING sample is drawn stops training
-# (raise) or is replaced by the next sample (skip: a warning names the file, the count is logged
-# after each epoch). Validation and test always raise: metrics over a changed set would lie.
-on_error: raise
+# SceneFlow with IGEV-Stereo's training recipe (the data option of +experiment=sceneflow_igev):
+# sceneflow.yaml's layout and test protocol, with IGEV's dense augmentor (crop 320x736,
+# scale/stretch, colour jitter, right-image eraser, y jitter) and batch 8.
+defaults:
+  - sceneflow
+  - override transform@train_dataset.transform: igev_dense
+  - _self_
 
 batch_size: 8
-eval_batch_size: 1
-num_workers: 2
-pin_memory: true

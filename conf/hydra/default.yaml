@@ -1,14 +1,12 @@
-# Each run gets its own folder under logs/<task_name>/, holding the resolved config (.hydra/).
-defaults:
-  - override hydra_logging: default
-  - override job_logging: default
-
+# Where a run writes: one folder per run, and per job of a sweep, under logs/<task_name>/.
+# Hydra keeps the composed config and the overrides in each folder's .hydra/.
 run:
   dir: ${paths.log_dir}/${task_name}/runs/${now:%Y-%m-%d}_${now:%H-%M-%S}
-sweep:
+sweep: # -m: the sweep's folder; each job gets a numbered subfolder (Hydra's default subdir)
   dir: ${paths.log_dir}/${task_name}/multiruns/${now:%Y-%m-%d}_${now:%H-%M-%S}
-  subdir: ${hydra.job.num}
 
+# Hydra's console and file logging as it ships, but the log file is named after the task
+# (train.log, eval.log, ...) rather than after the Python module.
 job_logging:
   handlers:
     file:

@@ -9,21 +9,6 @@
 # Focal loss stays the per-pixel mean: normalised by positives (focal_normalize=positives) its
 # ratio at weight 100 was 3.5 in median but 16 and 43 on single batches (few positives in a
 # crop divide a large sum), a noisier signal for the same direction. Do not tune on the study.
-_target_: icg_lightning.icg.ICG
-_partial_: true # the LightningModule passes feature_channels / feature_stride from the network
-intra_layers: 2
-cross_layers: 4
+defaults:
+  - full
 lambda_intra: 660.0
-lambda_cross_soft: 0.5
-lambda_cross_hard: 0.5
-descriptor_dim: 128
-num_heads: 4
-sinkhorn_iters: 20
-use_scores: true
-match_tol: 2.0
-unmatched_tol: 5.0
-dense_gt: null
-focal_alpha: 0.25
-focal_gamma: 2.0
-intra_target: interest
-focal_normalize: pixels
