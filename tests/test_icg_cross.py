@@ -4,7 +4,7 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from icg_lightning.icg import CrossDecoder, sample_descriptors
+from icg_lightning.icg import make_cross_decoder, sample_descriptors
 from icg_lightning.icg.assignment import log_dual_softmax, log_sinkhorn
 
 torch.set_num_threads(2)
@@ -42,7 +42,7 @@ def _inputs(b=2, k=6, n=5, c=8, seed=0):
 
 @pytest.mark.parametrize("layers", [0, 4, 6])
 def test_shapes_masking_and_row_sums(layers):
-    dec = CrossDecoder(8, layers, dim=16, num_heads=2)
+    dec = make_cross_decoder(8, layers, dim=16, num_heads=2)
     fl, fr, kl, kr, ml, mr, sl, sr = _inputs()
     log_p = dec(fl, fr, kl, kr, ml, mr, 4, sl, sr)
     assert log_p.shape == (2, 7, 6)
@@ -56,9 +56,9 @@ def test_shapes_masking_and_row_sums(layers):
 
 
 def test_layer_counts_and_parameters():
-    dec0 = CrossDecoder(320, 0)
+    dec0 = make_cross_decoder(320, 0)
     assert sum(p.numel() for p in dec0.parameters()) == 2  # temperature and dustbin score
-    dec4, dec6 = CrossDecoder(320, 4), CrossDecoder(320, 6)
+    dec4, dec6 = make_cross_decoder(320, 4), make_cross_decoder(320, 6)
     assert len(dec4.self_blocks) == len(dec4.cross_blocks) == 4
     d = 128
     block = (d * d + d) + (d * 2 * d + 2 * d) + (d * d + d) + (2 * d * 2 * d + 2 * d)
@@ -69,7 +69,7 @@ def test_layer_counts_and_parameters():
 
 
 def test_padded_keypoints_do_not_change_real_entries():
-    dec = CrossDecoder(8, 2, dim=16, num_heads=2).eval()
+    dec = make_cross_decoder(8, 2, dim=16, num_heads=2).eval()
     fl, fr, kl, kr, ml, mr, sl, sr = _inputs()
     base = dec(
         fl[1:], fr[1:], kl[1:, :4], kr[1:, :3], ml[1:, :4], mr[1:, :3], 4, sl[1:, :4], sr[1:, :3]
@@ -101,7 +101,7 @@ def test_dual_softmax_hand_computed():
 
 
 def test_gradients_reach_both_feature_maps():
-    dec = CrossDecoder(8, 1, dim=16, num_heads=2)
+    dec = make_cross_decoder(8, 1, dim=16, num_heads=2)
     fl, fr, kl, kr, ml, mr, sl, sr = _inputs()
     fl.requires_grad_(True)
     fr.requires_grad_(True)

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from icg_lightning.icg import ICG, IntraDecoder, focal_loss, intra_loss
+from icg_lightning.icg import ICGHeads, IntraDecoder, focal_loss, intra_loss
 from icg_lightning.icg.intra import check_resolution, keypoint_map
 
 torch.set_num_threads(2)
@@ -105,7 +105,9 @@ def test_keypoint_map_marks_rounded_valid_keypoints_once():
 
 @pytest.mark.parametrize("target", ["interest", "keypoints"])
 def test_icg_intra_target_option(target):
-    icg = ICG(16, intra_layers=1, lambda_cross_soft=0, lambda_cross_hard=0, intra_target=target)
+    icg = ICGHeads(
+        16, intra_layers=1, lambda_cross_soft=0, lambda_cross_hard=0, intra_target=target
+    )
     interest = torch.zeros(1, 1, 16, 32)
     interest[0, 0, 2:6, 3:9] = 1.0  # a dense pre-NMS blob around the one keypoint (4, 5)
     teacher = {
@@ -122,4 +124,4 @@ def test_icg_intra_target_option(target):
     _, stats = icg(torch.rand(1, 16, 4, 8), torch.rand(1, 16, 4, 8), teacher, {})
     assert stats["interest_fraction"].item() == pytest.approx(expected / (16 * 32))
     with pytest.raises(ValueError, match="intra_target"):
-        ICG(16, intra_target="nms")
+        ICGHeads(16, intra_target="nms")

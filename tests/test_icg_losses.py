@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from icg_lightning.icg import cross_hard_loss, cross_soft_loss, match_precision
+from icg_lightning.icg import cross_hard_loss, cross_soft_loss, match_precision_recall
 
 torch.set_num_threads(2)
 
@@ -143,6 +143,6 @@ def test_match_precision_mutual_argmax():
         ]
     )
     masks = torch.ones(1, 3, dtype=torch.bool), torch.ones(1, 2, dtype=torch.bool)
-    precision, recall = match_precision(a, target, *masks)
+    precision, recall = match_precision_recall(a, target, *masks)
     assert precision.item() == pytest.approx(0.5)
     assert recall.item() == pytest.approx(0.5)

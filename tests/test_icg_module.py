@@ -7,7 +7,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-from icg_lightning.icg import ICG, batched_ground_truth
+from icg_lightning.icg import ICGHeads, batched_ground_truth
 
 torch.set_num_threads(2)
 
@@ -65,25 +65,25 @@ def _fabricate(b=2, c=16, d=6.0, seed=0):
 
 
 def test_weights_decide_heads_and_parameters():
-    full = ICG(320)
+    full = ICGHeads(320)
     assert full.weights == {"intra": 100.0, "cross_soft": 0.5, "cross_hard": 0.5}
     assert full.needs_teacher
     assert (_n(full.intra), _n(full.cross)) == (224656, 1390977)
-    assert (_n(ICG(96).intra), _n(ICG(96).cross)) == (21712, 1361857)
-    intra_only = ICG(96, lambda_cross_soft=0, lambda_cross_hard=0)
+    assert (_n(ICGHeads(96).intra), _n(ICGHeads(96).cross)) == (21712, 1361857)
+    intra_only = ICGHeads(96, lambda_cross_soft=0, lambda_cross_hard=0)
     assert intra_only.cross is None and _n(intra_only) == 21712
-    cross_only = ICG(96, lambda_intra=0)
+    cross_only = ICGHeads(96, lambda_intra=0)
     assert cross_only.intra is None and _n(cross_only) == 1361857
-    nothing = ICG(96, lambda_intra=0, lambda_cross_soft=0, lambda_cross_hard=0)
+    nothing = ICGHeads(96, lambda_intra=0, lambda_cross_soft=0, lambda_cross_hard=0)
     assert not nothing.needs_teacher and nothing.weights == {} and _n(nothing) == 0
     with pytest.raises(ValueError, match="lambda_intra must be >= 0, got -1"):
-        ICG(96, lambda_intra=-1)
+        ICGHeads(96, lambda_intra=-1)
 
 
 def test_forward_contract_and_stats():
     fl, fr, teacher, batch = _fabricate()
-    icg = ICG(16, intra_layers=1, cross_layers=1, descriptor_dim=16, num_heads=2)
-    losses, stats = icg({"unary": fl}, fr, teacher, batch)
+    icg = ICGHeads(16, intra_layers=1, cross_layers=1, descriptor_dim=16, num_heads=2)
+    losses, stats = icg(fl, fr, teacher, batch)
     assert set(losses) == {"intra", "cross_soft", "cross_hard"}
     assert all(v.dim() == 0 and torch.isfinite(v) for v in losses.values())
     assert stats["keypoints"].item() == pytest.approx((12 + 9) / 2)
@@ -93,7 +93,7 @@ def test_forward_contract_and_stats():
     assert stats["gt_unmatched_r"].item() == pytest.approx(1.0)
     assert stats["teacher_precision"].item() == 1.0 and stats["teacher_recall"].item() == 1.0
     assert not any(v.requires_grad for v in stats.values())
-    only_soft, _ = ICG(16, lambda_intra=0, lambda_cross_hard=0, cross_layers=0)(
+    only_soft, _ = ICGHeads(16, lambda_intra=0, lambda_cross_hard=0, cross_layers=0)(
         fl, fr, teacher, batch
     )
     assert set(only_soft) == {"cross_soft"}
@@ -104,7 +104,7 @@ def test_every_loss_reaches_the_features(term):
     fl, fr, teacher, batch = _fabricate()
     fl.requires_grad_(True)
     fr.requires_grad_(True)
-    icg = ICG(16, intra_layers=1, cross_layers=1, descriptor_dim=16, num_heads=2)
+    icg = ICGHeads(16, intra_layers=1, cross_layers=1, descriptor_dim=16, num_heads=2)
     losses, _ = icg(fl, fr, teacher, batch)
     losses[term].backward()
     assert fl.grad.abs().sum() > 0 and fr.grad.abs().sum() > 0
@@ -115,14 +115,14 @@ def test_missing_teacher_key_is_named():
     fl, fr, teacher, batch = _fabricate()
     del teacher["assignment"]
     with pytest.raises(KeyError, match="assignment"):
-        ICG(16, lambda_intra=0, cross_layers=0)(fl, fr, teacher, batch)
+        ICGHeads(16, lambda_intra=0, cross_layers=0)(fl, fr, teacher, batch)
 
 
 def test_configs_compose_and_override():
     with initialize_config_dir(str(CONF), version_base="1.3"):
         cfg = compose(overrides=["+icg=full", "icg.cross_layers=6", "icg.lambda_intra=50"])
         icg = instantiate(cfg.icg)(feature_channels=96, feature_stride=4)
-        assert isinstance(icg, ICG) and len(icg.cross.self_blocks) == 6
+        assert isinstance(icg, ICGHeads) and len(icg.cross.self_blocks) == 6
         assert icg.weights == {"intra": 50.0, "cross_soft": 0.5, "cross_hard": 0.5}
         intra = instantiate(compose(overrides=["+icg=intra"]).icg)(feature_channels=96)
         assert intra.weights == {"intra": 100.0} and intra.cross is None
@@ -135,7 +135,9 @@ def test_learning_lowers_all_three_losses():
     torch.manual_seed(0)
     fl, fr, teacher, batch = _fabricate(b=1)
     feats_l, feats_r = torch.nn.Parameter(fl * 0.1), torch.nn.Parameter(fr * 0.1)
-    icg = ICG(16, intra_layers=1, cross_layers=1, descriptor_dim=32, num_heads=2, sinkhorn_iters=10)
+    icg = ICGHeads(
+        16, intra_layers=1, cross_layers=1, descriptor_dim=32, num_heads=2, sinkhorn_iters=10
+    )
     opt = torch.optim.Adam([feats_l, feats_r, *icg.parameters()], lr=3e-3)
     first = None
     for _ in range(120):  # ~1 s on an idle core; the losses fall ~50x by then
@@ -181,7 +183,7 @@ def test_trimming_the_padding_changes_no_loss():
     assert trimmed["keypoints_l"].shape == (2, 12, 2) and trimmed["assignment"].shape == (2, 13, 13)
     assert torch.equal(trimmed["assignment"], teacher["assignment"])
     torch.manual_seed(0)
-    icg = ICG(16, intra_layers=1, cross_layers=1, descriptor_dim=16, num_heads=2).eval()
+    icg = ICGHeads(16, intra_layers=1, cross_layers=1, descriptor_dim=16, num_heads=2).eval()
     with torch.no_grad():
         a, _ = icg(fl, fr, teacher, batch)
         b, _ = icg(fl, fr, padded, batch)

@@ -1,7 +1,7 @@
 # ICGNet's full recipe (paper eq. 4): L_disp + 100 L_intra + 0.5 L_cross_soft + 0.5 L_cross_hard.
 # Every key is a command-line override, e.g. `icg.cross_layers=6 icg.lambda_intra=0`.
 # A weight of 0 removes its head and term entirely; `icg=none` removes all of them.
-_target_: icg_lightning.icg.ICG
+_target_: icg_lightning.icg.ICGHeads
 _partial_: true # the LightningModule passes feature_channels / feature_stride from the network
 intra_layers: 2 # bottleneck blocks of D_intra (paper ablation: 1, 2, 4)
 cross_layers: 4 # self+cross attention layer pairs of D_cross (paper ablation: 0, 4, 6)

@@ -85,6 +85,17 @@ def build_network(ckpt: dict[str, Any], model_cfg: DictConfig | dict | None = No
     return net.eval()
 
 
+# Names of the heads' code before a rename, as checkpoints written earlier hold them.
+_RENAMED_TARGETS = {"icg_lightning.icg.ICG": "icg_lightning.icg.ICGHeads"}
+_RENAMED_KEY_PARTS = {".qkv_q.": ".to_q.", ".qkv_kv.": ".to_kv."}
+
+
+def _renamed_key(key: str) -> str:
+    for old, new in _RENAMED_KEY_PARTS.items():
+        key = key.replace(old, new)
+    return key
+
+
 def _run_config(ckpt_path: Path | None) -> DictConfig | None:
     """The config of the run that wrote ``ckpt_path``: its ``config_resolved.yaml`` or
     ``.hydra/config.yaml``, found in the checkpoint's folder or up to three folders above
@@ -112,7 +123,11 @@ def build_icg_heads(
         ``(icg, teacher, "")``, or ``(None, None, why)`` when the checkpoint has no ICG heads
         (an ``icg=none`` run, an exported network) or their configs cannot be found.
     """
-    state = {k[len("icg.") :]: v for k, v in ckpt["state_dict"].items() if k.startswith("icg.")}
+    state = {
+        _renamed_key(k[len("icg.") :]): v
+        for k, v in ckpt["state_dict"].items()
+        if k.startswith("icg.")
+    }
     if not state:
         return None, None, "the checkpoint holds no ICG heads (icg=none, or an exported network)"
     icg_cfg, teacher_cfg = ckpt.get("icg_config"), ckpt.get("teacher_config")
@@ -122,6 +137,8 @@ def build_icg_heads(
             return None, None, "no icg / teacher config in the checkpoint or its run folder"
         icg_cfg = OmegaConf.to_container(run_cfg.icg, resolve=True)
         teacher_cfg = OmegaConf.to_container(run_cfg.teacher, resolve=True)
+    icg_cfg = dict(icg_cfg)
+    icg_cfg["_target_"] = _RENAMED_TARGETS.get(icg_cfg["_target_"], icg_cfg["_target_"])
     icg = hydra.utils.instantiate(OmegaConf.create(icg_cfg))
     if not isinstance(icg, nn.Module):  # a partial waiting for the network's feature shape
         icg = icg(feature_channels=net.feature_channels, feature_stride=net.feature_stride)

@@ -25,6 +25,7 @@ from torch import Tensor
 
 __all__ = ["augment_with_dustbins", "log_dual_softmax", "log_sinkhorn", "pair_mask"]
 
+# The log-score of a masked entry, the one value every function of the heads fills with:
 # exp(-1e4) is 0 in float32/float64, and 1e4 is far above any score the decoders produce.
 _FILL = -1.0e4
 

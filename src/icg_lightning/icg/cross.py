@@ -16,9 +16,10 @@ self-attention and cross-attention layers"):
 5. A final projection, scores ``<d_i, d_j> / sqrt(dim)``, log-domain Sinkhorn with a learned
    dustbin score (see ``assignment.py`` for why Sinkhorn).
 
-With ``num_layers == 0`` (the paper's ablation) steps 2-4 vanish: ``P'`` is the dual softmax of
-the cosine similarities of the raw sampled features over a learned temperature, with a learned
-dustbin score; the decoder has exactly two parameters.
+That is :class:`AttentionDecoder`. With ``num_layers == 0`` (the paper's ablation) steps 2-4
+vanish: :class:`CosineAssignment` gives ``P'`` as the dual softmax of the cosine similarities of
+the raw sampled features over a learned temperature, with a learned dustbin score (exactly two
+parameters). :func:`make_cross_decoder` picks one from the number of layers.
 """
 
 from __future__ import annotations
@@ -31,8 +32,15 @@ from torch import Tensor, nn
 
 from .assignment import log_dual_softmax, log_sinkhorn
 
-__all__ = ["AttentionBlock", "CrossDecoder", "KeypointEncoder", "normalize_keypoints"]
-__all__ += ["sample_descriptors"]
+__all__ = [
+    "AttentionBlock",
+    "AttentionDecoder",
+    "CosineAssignment",
+    "KeypointEncoder",
+    "make_cross_decoder",
+    "normalize_keypoints",
+    "sample_descriptors",
+]
 
 
 def sample_descriptors(feats: Tensor, keypoints: Tensor, stride: int) -> Tensor:
@@ -103,8 +111,8 @@ class AttentionBlock(nn.Module):
         if dim % num_heads:
             raise ValueError(f"descriptor_dim {dim} is not divisible by num_heads {num_heads}")
         self.num_heads = num_heads
-        self.qkv_q = nn.Linear(dim, dim)
-        self.qkv_kv = nn.Linear(dim, 2 * dim)
+        self.to_q = nn.Linear(dim, dim)
+        self.to_kv = nn.Linear(dim, 2 * dim)
         self.merge = nn.Linear(dim, dim)
         self.mlp = nn.Sequential(
             nn.Linear(2 * dim, 2 * dim), nn.LayerNorm(2 * dim), nn.GELU(), nn.Linear(2 * dim, dim)
@@ -113,8 +121,8 @@ class AttentionBlock(nn.Module):
     def forward(self, x: Tensor, source: Tensor, source_mask: Tensor) -> Tensor:
         b, k, d = x.shape
         heads = self.num_heads
-        q = self.qkv_q(x).view(b, k, heads, d // heads).transpose(1, 2)
-        kv = self.qkv_kv(source).view(b, source.shape[1], 2, heads, d // heads)
+        q = self.to_q(x).view(b, k, heads, d // heads).transpose(1, 2)
+        kv = self.to_kv(source).view(b, source.shape[1], 2, heads, d // heads)
         key, value = kv.permute(2, 0, 3, 1, 4)
         # A source with no real keypoint would make every key masked (NaN softmax): let such an
         # image attend to its zeroed padding instead; its rows have no real column anyway.
@@ -125,12 +133,69 @@ class AttentionBlock(nn.Module):
         return x + self.mlp(torch.cat([x, message], dim=-1))
 
 
-class CrossDecoder(nn.Module):
-    """``D_cross``: keypoints + unary features of both views -> ``log P'`` ``[B, K+1, N+1]``.
+def make_cross_decoder(
+    in_channels: int,
+    num_layers: int = 4,
+    dim: int = 128,
+    num_heads: int = 4,
+    sinkhorn_iters: int = 20,
+    use_scores: bool = True,
+) -> nn.Module:
+    """``D_cross`` of ``num_layers`` layers: :class:`AttentionDecoder`, or for 0 layers (the
+    paper's ablation) :class:`CosineAssignment`. Both map the same inputs to ``log P'``.
 
     Args:
         in_channels: channels ``C`` of the unary features.
         num_layers: self+cross layer pairs (paper: 4; ablation 0, 4, 6).
+        dim, num_heads, sinkhorn_iters, use_scores: see :class:`AttentionDecoder` (unused by
+            the cosine assignment).
+    """
+    if num_layers < 0:
+        raise ValueError(f"cross_layers must be >= 0, got {num_layers}")
+    if num_layers == 0:
+        return CosineAssignment()
+    return AttentionDecoder(in_channels, num_layers, dim, num_heads, sinkhorn_iters, use_scores)
+
+
+class CosineAssignment(nn.Module):
+    """``D_cross`` with no layer: the dual softmax of the cosine similarities of the raw
+    sampled features over a learned temperature, with a learned dustbin score. Two parameters.
+
+    Called as :class:`AttentionDecoder` is; ``scores_l/r`` are accepted and unused.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.bin_score = nn.Parameter(torch.tensor(1.0))
+        # cos / 0.1 spans [-10, 10]: a softmax sharp enough to express one-to-one matches.
+        self.log_temperature = nn.Parameter(torch.tensor(math.log(0.1)))
+
+    def forward(
+        self,
+        feats_l: Tensor,
+        feats_r: Tensor,
+        kpts_l: Tensor,
+        kpts_r: Tensor,
+        mask_l: Tensor,
+        mask_r: Tensor,
+        stride: int,
+        scores_l: Tensor | None = None,
+        scores_r: Tensor | None = None,
+    ) -> Tensor:
+        """``log P'`` ``[B, K+1, N+1]`` (dustbin last); arguments as :meth:`AttentionDecoder.forward`."""
+        desc_l = sample_descriptors(feats_l, kpts_l, stride) * mask_l[..., None]
+        desc_r = sample_descriptors(feats_r, kpts_r, stride) * mask_r[..., None]
+        cosine = F.normalize(desc_l, dim=-1) @ F.normalize(desc_r, dim=-1).transpose(1, 2)
+        scores = cosine / self.log_temperature.exp()
+        return log_dual_softmax(scores, self.bin_score, mask_l, mask_r)
+
+
+class AttentionDecoder(nn.Module):
+    """``D_cross``: keypoints + unary features of both views -> ``log P'`` ``[B, K+1, N+1]``.
+
+    Args:
+        in_channels: channels ``C`` of the unary features.
+        num_layers: self+cross layer pairs (paper: 4; ablation 4, 6), at least 1.
         dim: descriptor width after projection.
         num_heads: attention heads.
         sinkhorn_iters: Sinkhorn iterations.
@@ -147,16 +212,14 @@ class CrossDecoder(nn.Module):
         use_scores: bool = True,
     ) -> None:
         super().__init__()
-        if num_layers < 0:
-            raise ValueError(f"cross_layers must be >= 0, got {num_layers}")
+        if num_layers < 1:
+            raise ValueError(
+                f"AttentionDecoder needs >= 1 layer, got {num_layers} (0: CosineAssignment)"
+            )
         self.num_layers = num_layers
         self.sinkhorn_iters = sinkhorn_iters
         self.use_scores = use_scores
         self.bin_score = nn.Parameter(torch.tensor(1.0))
-        if num_layers == 0:
-            # cos / 0.1 spans [-10, 10]: a softmax sharp enough to express one-to-one matches.
-            self.log_temperature = nn.Parameter(torch.tensor(math.log(0.1)))
-            return
         self.dim = dim
         self.input_norm = nn.LayerNorm(in_channels)
         self.input_proj = nn.Linear(in_channels, dim)
@@ -188,10 +251,6 @@ class CrossDecoder(nn.Module):
         """
         desc_l = sample_descriptors(feats_l, kpts_l, stride) * mask_l[..., None]
         desc_r = sample_descriptors(feats_r, kpts_r, stride) * mask_r[..., None]
-        if self.num_layers == 0:
-            cosine = F.normalize(desc_l, dim=-1) @ F.normalize(desc_r, dim=-1).transpose(1, 2)
-            scores = cosine / self.log_temperature.exp()
-            return log_dual_softmax(scores, self.bin_score, mask_l, mask_r)
         height, width = feats_l.shape[-2] * stride, feats_l.shape[-1] * stride
         x_l = self._embed(desc_l, kpts_l, scores_l, height, width) * mask_l[..., None]
         x_r = self._embed(desc_r, kpts_r, scores_r, height, width) * mask_r[..., None]

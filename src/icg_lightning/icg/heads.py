@@ -1,6 +1,6 @@
-"""``ICG``: the training-only heads and losses of ICGNet, as one module for the LightningModule.
+"""``ICGHeads``: the training-only heads and losses of ICGNet, as one module for the LightningModule.
 
-``losses, stats = icg(feats_l, feats_r, teacher_out, batch)``; the LightningModule multiplies
+``losses, stats = icg(unary_l, unary_r, teacher_out, batch)``; the LightningModule multiplies
 ``losses[name]`` by ``icg.weights[name]`` and adds ``L_disp`` (paper eq. 4). A weight of 0
 removes its term: ``lambda_intra = 0`` builds no intra decoder; both cross weights 0 build no
 cross decoder. Nothing here runs at test time.
@@ -14,8 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..models import unary_features
-from .cross import CrossDecoder
+from .cross import make_cross_decoder
 from .intra import (
     FOCAL_NORMALIZATIONS,
     INTRA_TARGETS,
@@ -24,10 +23,10 @@ from .intra import (
     intra_loss,
     keypoint_map,
 )
-from .losses import cross_hard_loss, cross_soft_loss, match_precision
+from .losses import cross_hard_loss, cross_soft_loss, match_precision_recall
 from .matching import batched_ground_truth
 
-__all__ = ["ICG", "trim_keypoint_padding"]
+__all__ = ["ICGHeads", "trim_keypoint_padding"]
 
 _TEACHER_KEYS_CROSS = ("keypoints_l", "keypoints_r", "kp_mask_l", "kp_mask_r", "assignment")
 
@@ -59,7 +58,7 @@ def trim_keypoint_padding(teacher_out: Mapping[str, Tensor]) -> dict[str, Tensor
     return out
 
 
-class ICG(nn.Module):
+class ICGHeads(nn.Module):
     """Intra-view decoder + cross-view decoder + the three ICG losses.
 
     Args:
@@ -135,7 +134,7 @@ class ICG(nn.Module):
         )
         needs_cross = "cross_soft" in self.weights or "cross_hard" in self.weights
         self.cross = (
-            CrossDecoder(
+            make_cross_decoder(
                 feature_channels,
                 cross_layers,
                 descriptor_dim,
@@ -154,15 +153,16 @@ class ICG(nn.Module):
 
     def forward(
         self,
-        feats_l: Tensor | Mapping[str, Tensor],
-        feats_r: Tensor | Mapping[str, Tensor],
+        unary_l: Tensor,
+        unary_r: Tensor,
         teacher_out: Mapping[str, Tensor],
         batch: Mapping[str, Any],
     ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """Unweighted losses of the enabled terms and detached statistics.
 
         Args:
-            feats_l, feats_r: unary features ``[B, C, H/4, W/4]`` (or ``net.features`` dicts).
+            unary_l, unary_r: the unary features ``[B, C, H/4, W/4]`` of both views (what
+                :func:`icg_lightning.models.unary_features` reads from ``net.features()``).
             teacher_out: the teacher contract (``keypoints_l/r [B,K,2]``, ``kp_mask_l/r [B,K]``,
                 ``scores_l/r [B,K]``, ``interest_l/r [B,1,H,W]``, ``assignment [B,K+1,K+1]``).
             batch: the training batch; ``disp`` ``[B,1,H,W]``, ``valid``, optional ``occ``.
@@ -174,7 +174,7 @@ class ICG(nn.Module):
             ``teacher_precision``/``teacher_recall`` of mutual-argmax matches against the GT;
             ``interest_fraction``, the positive fraction of the ``L_intra`` target).
         """
-        f_l, f_r = unary_features(feats_l), unary_features(feats_r)
+        f_l, f_r = unary_l, unary_r
         losses: dict[str, Tensor] = {}
         stats: dict[str, Tensor] = {}
         if self.intra is not None:
@@ -241,8 +241,8 @@ class ICG(nn.Module):
     @torch.no_grad()
     def inspect(
         self,
-        feats_l: Tensor | Mapping[str, Tensor],
-        feats_r: Tensor | Mapping[str, Tensor],
+        unary_l: Tensor,
+        unary_r: Tensor,
         teacher_out: Mapping[str, Tensor],
         batch: Mapping[str, Any],
     ) -> dict[str, Tensor]:
@@ -258,7 +258,7 @@ class ICG(nn.Module):
             ``log_assignment`` ``[B,K+1,N+1]``, the student's ``log P'``; ``gt`` the GT
             assignment (bool, same shape).
         """
-        f_l, f_r = unary_features(feats_l), unary_features(feats_r)
+        f_l, f_r = unary_l, unary_r
         was_training = self.training
         self.eval()
         try:
@@ -312,8 +312,8 @@ class ICG(nn.Module):
     ) -> dict[str, Tensor]:
         """Per-image keypoint / label counts and student / teacher match precision."""
         b = target.shape[0]
-        student_p, student_r = match_precision(log_p.detach(), target, mask_l, mask_r)
-        teacher_p, teacher_r = match_precision(reference, target, mask_l, mask_r)
+        student_p, student_r = match_precision_recall(log_p.detach(), target, mask_l, mask_r)
+        teacher_p, teacher_r = match_precision_recall(reference, target, mask_l, mask_r)
         return {
             "keypoints": (mask_l.sum() + mask_r.sum()).float() / (2 * b),
             "gt_matches": target[:, :-1, :-1].sum().float() / b,

@@ -1,7 +1,7 @@
 """The cross-view losses (paper eqs. 2 and 3) and the match-precision statistic.
 
 All functions take the student's ``log P'`` ``[B, K+1, N+1]`` (dustbin last row/column, as
-returned by ``CrossDecoder``), read only the entries of real keypoints plus the dustbins, and are
+returned by the decoders of ``cross.py``), read only the entries of real keypoints plus the dustbins, and are
 safe with ``-inf`` on padding: masked entries are replaced (``torch.where``) before any
 ``logsumexp``, so their gradient is exactly 0 and never NaN.
 
@@ -15,11 +15,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .assignment import pair_mask
+from .assignment import _FILL, pair_mask
 
-__all__ = ["cross_hard_loss", "cross_soft_loss", "match_precision", "mutual_matches"]
-
-_FILL = -1.0e4
+__all__ = ["cross_hard_loss", "cross_soft_loss", "match_precision_recall", "mutual_matches"]
 
 
 def cross_soft_loss(
@@ -118,7 +116,7 @@ def mutual_matches(assignment: Tensor, mask_l: Tensor, mask_r: Tensor) -> tuple[
     return best_col, mask_l & (best_col < n) & mutual
 
 
-def match_precision(
+def match_precision_recall(
     assignment: Tensor, target: Tensor, mask_l: Tensor, mask_r: Tensor
 ) -> tuple[Tensor, Tensor]:
     """Precision and recall of the mutual-argmax matches of an assignment against the GT.
