@@ -199,9 +199,9 @@ def test_baseline_never_runs_the_teacher(tmp_path):
             raise AssertionError("the teacher ran in baseline training")
 
     cfg = compose_config("train", ["icg=none", "model=gwcnet_cpu"], tmp_path)
+    assert cfg.module.teacher is None  # icg=none decides: the teacher is not even built
     net = hydra.utils.instantiate(cfg.model)
     module = StereoLitModule(net, teacher=ExplodingTeacher(), icg=None)
-    assert module.teacher is None
     batch = {
         "left": torch.rand(1, 3, 64, 128),
         "right": torch.rand(1, 3, 64, 128),

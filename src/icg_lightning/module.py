@@ -68,7 +68,8 @@ class StereoLitModule(pl.LightningModule):
 
     Args:
         net: the stereo network (model contract in ``docs/contracts.md``).
-        teacher: frozen detector + matcher, or ``None`` (``teacher=none``).
+        teacher: frozen detector + matcher, or ``None`` (``icg=none`` sets it so; ``teacher=none``).
+            Kept as given: it runs only when an ICG term needs it.
         icg: the ICG heads, a module or a partial taking ``feature_channels`` and
             ``feature_stride``; ``None`` for baseline training (``icg=none``).
         optimizer: partial ``torch.optim`` constructor (Hydra ``_partial_: true``).
@@ -109,9 +110,6 @@ class StereoLitModule(pl.LightningModule):
                 "the ICG losses need a teacher, but teacher=none: choose a teacher "
                 "(e.g. teacher=aliked_lightglue) or icg=none"
             )
-        if teacher is not None and (self.icg is None or not self.icg.needs_teacher):
-            log.info("no ICG term needs the teacher: it is dropped and never runs")
-            teacher = None
         # A list hides the teacher from nn.Module registration (optimizer, state_dict, DDP).
         self._teacher = [teacher] if teacher is not None else []
         self.optimizer_factory = optimizer

@@ -20,7 +20,7 @@ from typing import Any
 import hydra
 import lightning.pytorch as pl
 import torch
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, OmegaConf
 
 from icg_lightning.callbacks import find_last_checkpoint
 from icg_lightning.checkpoints import load_checkpoint, network_state_dict
@@ -69,11 +69,6 @@ def build(cfg: DictConfig) -> tuple[pl.LightningDataModule, pl.LightningModule]:
         cfg.teacher._target_ if cfg.get("teacher") else None,
         cfg.icg._target_ if cfg.get("icg") else None,
     )
-    if cfg.get("icg") is None and cfg.module.get("teacher") is not None:
-        # Baseline training: the teacher is not even built (no weights needed, nothing runs).
-        log.info("icg=none: the teacher is not built")
-        with open_dict(cfg):
-            cfg.module.teacher = None
     module: pl.LightningModule = hydra.utils.instantiate(cfg.module, net=net)
     module.model_config = OmegaConf.to_container(cfg.model, resolve=True)
     if module.icg is not None and module.teacher is not None:
