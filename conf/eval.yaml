@@ -14,6 +14,7 @@ defaults:
   - trainer: default
   - paths: default
   - hydra: default
+  - protocol
 
 task_name: eval
 tags: [eval]
@@ -21,8 +22,8 @@ seed: 12345
 ckpt_path: ???
 # null: evaluate `data` only; else a list of data options, e.g. [kitti12,kitti15,middlebury_h]
 benchmarks: null
-eval_max_disp: 192
-eval_pad_multiple: 32
+eval_max_disp: ${protocol.max_disp} # conf/protocol.yaml
+eval_pad_multiple: ${protocol.pad_multiple}
 # pictures of the first N test samples of each benchmark, and report.md (0: neither). With a
 # checkpoint of an ICG run, also the teacher's and the student's interest maps and the matches.
 pictures: 2

@@ -16,6 +16,7 @@ defaults:
   - trainer: default
   - paths: default
   - hydra: default
+  - protocol
 task_name: predict
 ckpt_path: ???
 # Inputs: left/right (+ gt), or pairs, or data (see above).
@@ -38,5 +39,5 @@ submission: false
 submission_zip_folder: auto
 device: auto   # auto = cuda when available, else cpu; or cpu, cuda, cuda:1
 progress: true # the tqdm bar (on stderr)
-eval_pad_multiple: 32
-eval_max_disp: 192 # EPE / bad-2 of the side-by-side picture over valid & gt < this
+eval_pad_multiple: ${protocol.pad_multiple} # conf/protocol.yaml
+eval_max_disp: ${protocol.max_disp} # EPE / bad-2 of the side-by-side picture over valid & gt < this

@@ -16,6 +16,7 @@ defaults:
   - callbacks: default
   - paths: default
   - hydra: default
+  - protocol
   - debug: null
 
 task_name: train
@@ -40,8 +41,8 @@ module:
   optimizer: ${optim.optimizer}
   scheduler: ${optim.scheduler}
   scheduler_interval: ${optim.interval}
-  eval_max_disp: 192 # metrics on valid & gt < eval_max_disp (SceneFlow protocol)
-  eval_pad_multiple: 32 # test-time padding (replicate), cropped back before the metrics
+  eval_max_disp: ${protocol.max_disp} # metrics on valid & gt < eval_max_disp (conf/protocol.yaml)
+  eval_pad_multiple: ${protocol.pad_multiple} # test-time padding, cropped back before the metrics
   image_log_every_n_steps: 200 # TensorBoard pictures (left, GT, prediction, error)
   grad_ratio_every_n_steps: 50 # log train/grad_ratio_<term>: ICG gradient on the unary features over L_disp's
   stream_record_batches: 3 # data_stream.json: the first batches' ids and crops (pairing fingerprint)
