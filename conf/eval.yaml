@@ -1,4 +1,4 @@
-# Evaluation: python -m icg_lightning.eval ckpt_path=PATH [data=NAME | benchmarks=[a,b,...]]
+# Evaluation: python -m icg_lightning.eval ckpt_path=PATH [data=NAME] [test_benchmarks=[a,b,...]]
 #
 # Runs the bare network (no teacher, no ICG heads) on each benchmark's test loader, prints a
 # metrics table and writes it as JSON and Markdown into the run folder. The network's
@@ -20,8 +20,9 @@ task_name: eval
 tags: [eval]
 seed: 12345
 ckpt_path: ???
-# null: evaluate `data` only; else a list of data options, e.g. [kitti12,kitti15,middlebury_h]
-benchmarks: null
+# data options tested after `data`, as in train.yaml, e.g. [kitti15,middlebury_h] (`~data`:
+# only these)
+test_benchmarks: []
 eval_max_disp: ${protocol.max_disp} # conf/protocol.yaml
 eval_pad_multiple: ${protocol.pad_multiple}
 # pictures of the first N test samples of each benchmark, and report.md (0: neither). With a

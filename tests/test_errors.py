@@ -10,9 +10,10 @@ from pathlib import Path
 import pytest
 from hydra.errors import InstantiationException
 
+from conftest import compose_config
 from icg_lightning.checkpoints import CheckpointError, load_checkpoint
 from icg_lightning.data.io import StereoFileError
-from icg_lightning.utils import entry_point, one_line, user_error
+from icg_lightning.utils import entry_point, one_line, run_benchmarks, user_error
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -100,3 +101,9 @@ def test_entry_point_exit_status_and_passthrough(tmp_path, capsys, monkeypatch):
     with pytest.raises(RuntimeError):
         bug()
     assert issubclass(CheckpointError, ValueError)
+
+
+def test_eval_with_nothing_to_evaluate_says_what_to_give(tmp_path):
+    cfg = compose_config("eval", ["ckpt_path=unused.ckpt", "~data"], tmp_path)
+    with pytest.raises(ValueError, match=r"give data=NAME and/or test_benchmarks=\[NAME"):
+        run_benchmarks(None, cfg, cfg.get("data"), {})

@@ -188,7 +188,7 @@ def icg_run(tmp_path_factory, data_dir):
 def _eval(ckpt_path, tmp_path, data_dir):
     cfg = compose_config(
         "eval",
-        [f"ckpt_path={ckpt_path}", "benchmarks=[motorcycle]", "pictures=1"],
+        [f"ckpt_path={ckpt_path}", "~data", "test_benchmarks=[motorcycle]", "pictures=1"],
         tmp_path,
         data_dir,
     )

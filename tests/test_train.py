@@ -81,7 +81,7 @@ def test_checkpoint_has_no_teacher_and_eval_reproduces_test(trained_run, tmp_pat
     assert ckpt["model_config"]["_target_"] == cfg.model._target_
     assert not any(k.startswith("teacher") or k.startswith("_teacher") for k in ckpt["state_dict"])
     eval_cfg = compose_config(
-        "eval", [f"ckpt_path={ckpt_path}", "benchmarks=[motorcycle]"], tmp_path
+        "eval", [f"ckpt_path={ckpt_path}", "~data", "test_benchmarks=[motorcycle]"], tmp_path
     )
     results = evaluate(eval_cfg)
     train_results = json.loads((root / "out" / "results.json").read_text())

@@ -1,7 +1,8 @@
 """Evaluate a checkpoint on one or several benchmarks with the bare network.
 
     python -m icg_lightning.eval ckpt_path=PATH data=motorcycle
-    python -m icg_lightning.eval ckpt_path=PATH benchmarks=[kitti12,kitti15,middlebury_h]
+    python -m icg_lightning.eval ckpt_path=PATH data=kitti12 test_benchmarks=[kitti15,middlebury_h]
+    python -m icg_lightning.eval ckpt_path=PATH "~data" test_benchmarks=[kitti12,kitti15]
 
 Only ``net`` runs (no teacher, no ICG heads): exactly the baseline's inference cost. Prints the
 metrics table and writes ``results.json`` and ``results.md`` into the run folder, then pictures
@@ -28,12 +29,10 @@ from icg_lightning.checkpoints import build_icg_heads, build_network, load_check
 from icg_lightning.module import StereoLitModule
 from icg_lightning.report import write_pictures, write_report
 from icg_lightning.utils import (
-    benchmark_config,
-    data_option_name,
     entry_point,
     eval_trainer_kwargs,
-    evaluate_benchmark,
     flush_denormals,
+    run_benchmarks,
     task_wrapper,
     write_results,
 )
@@ -43,7 +42,7 @@ log = logging.getLogger(__name__)
 
 @task_wrapper
 def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
-    """Evaluate ``cfg.ckpt_path`` on ``cfg.benchmarks`` (or ``cfg.data``); returns the results."""
+    """Evaluate ``cfg.ckpt_path`` on ``cfg.data`` and ``cfg.test_benchmarks``; the results."""
     flush_denormals()
     if cfg.get("seed") is not None:
         pl.seed_everything(cfg.seed, workers=True)
@@ -61,16 +60,9 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
         eval_max_disp=cfg.eval_max_disp,
         eval_pad_multiple=cfg.eval_pad_multiple,
     )
-    names = list(cfg.benchmarks) if cfg.get("benchmarks") else [None]
-    results: dict[str, dict[str, float]] = {}
-    datamodules = {}
-    for name in names:
-        data_cfg = cfg.data if name is None else benchmark_config(cfg, name)
-        metrics, datamodule = evaluate_benchmark(
-            module, data_cfg, eval_trainer_kwargs(cfg, distributed=True)
-        )
-        results[name or data_option_name()] = metrics
-        datamodules[name or data_option_name()] = datamodule
+    results, datamodules = run_benchmarks(
+        module, cfg, cfg.get("data"), eval_trainer_kwargs(cfg, distributed=True)
+    )
     if rank_zero_only.rank != 0:
         # under DDP every rank runs this function and holds the same (gathered) figures
         return results

@@ -26,13 +26,11 @@ from icg_lightning.callbacks import find_last_checkpoint
 from icg_lightning.checkpoints import load_checkpoint, network_state_dict
 from icg_lightning.provenance import write_run_info
 from icg_lightning.utils import (
-    benchmark_config,
-    data_option_name,
     entry_point,
     eval_trainer_kwargs,
-    evaluate_benchmark,
     flush_denormals,
     instantiate_list,
+    run_benchmarks,
     save_prediction_picture,
     task_wrapper,
     write_results,
@@ -120,14 +118,10 @@ def train(cfg: DictConfig) -> dict[str, Any]:
             module.load_state_dict(state)
         elif cfg.get("train", True):
             log.warning("no best checkpoint (no validation ran?): testing the current weights")
-        results: dict[str, dict[str, float]] = {}
-        names = [data_option_name()] + list(cfg.get("test_benchmarks") or [])
-        for name in names:
-            # the first benchmark is the data module just trained on: it is not built again
-            data = datamodule if name == names[0] else benchmark_config(cfg, name)
-            bench_metrics, bench_dm = evaluate_benchmark(module, data, eval_trainer_kwargs(cfg))
-            results[name] = bench_metrics
-            if not cfg.trainer.get("fast_dev_run"):
+        # the data module just trained on is tested first, not built again
+        results, datamodules = run_benchmarks(module, cfg, datamodule, eval_trainer_kwargs(cfg))
+        if not cfg.trainer.get("fast_dev_run"):
+            for name, bench_dm in datamodules.items():
                 save_prediction_picture(module, bench_dm, out_dir / "predictions" / f"{name}.png")
         write_results(results, out_dir)
         for name, r in results.items():

@@ -39,6 +39,7 @@ __all__ = [
     "data_option_name",
     "eval_trainer_kwargs",
     "evaluate_benchmark",
+    "run_benchmarks",
     "write_results",
     "save_prediction_picture",
 ]
@@ -199,6 +200,41 @@ def evaluate_benchmark(
     for r in results:
         merged.update({k: float(v) for k, v in r.items()})
     return merged, datamodule
+
+
+def run_benchmarks(
+    module: pl.LightningModule,
+    cfg: DictConfig,
+    first: DictConfig | pl.LightningDataModule | None,
+    trainer_kwargs: dict[str, Any],
+) -> tuple[dict[str, dict[str, float]], dict[str, pl.LightningDataModule]]:
+    """Test ``module`` on the run's data and on each of ``cfg.test_benchmarks``.
+
+    The one benchmark loop of ``train`` and ``eval``: names -> data config -> ``trainer.test``.
+    Writing the results is left to the caller (under DDP only rank 0 writes).
+
+    Args:
+        module: the LightningModule whose ``test_step`` runs.
+        cfg: the run's config; ``test_benchmarks`` lists data options (``conf/data/<name>``).
+        first: the run's own data (``train`` passes the data module it trained on, ``eval`` its
+            ``data`` config), tested first under the chosen ``data=`` option's name; ``None``
+            tests only ``test_benchmarks``.
+        trainer_kwargs: see :func:`eval_trainer_kwargs`.
+
+    Returns:
+        ``({name: metrics}, {name: datamodule})``, in test order.
+    """
+    plan: list[tuple[str, DictConfig | pl.LightningDataModule]] = []
+    if first is not None:
+        plan.append((data_option_name(), first))
+    plan += [(name, benchmark_config(cfg, name)) for name in cfg.get("test_benchmarks") or []]
+    if not plan:
+        raise ValueError("nothing to evaluate: give data=NAME and/or test_benchmarks=[NAME,...]")
+    results: dict[str, dict[str, float]] = {}
+    datamodules: dict[str, pl.LightningDataModule] = {}
+    for name, data in plan:
+        results[name], datamodules[name] = evaluate_benchmark(module, data, trainer_kwargs)
+    return results, datamodules
 
 
 def data_option_name() -> str:
