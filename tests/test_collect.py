@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-from collect import collect, markdown_table  # noqa: E402
+from collect import collect, markdown_table
 
 
 def _job(root, num, overrides, results):

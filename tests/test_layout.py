@@ -6,6 +6,7 @@ import ast
 from pathlib import Path
 
 import pytest
+import yaml
 
 import icg_lightning
 
@@ -41,3 +42,11 @@ def test_the_rule_sees_relative_and_absolute_imports(tmp_path, monkeypatch):
     source = "from ..models import unary_features\nimport icg_lightning.teachers.base\n"
     monkeypatch.setattr(Path, "read_text", lambda self: source if self == fake else "")
     assert _imported_packages(fake) == {"models", "teachers"}
+
+
+def test_pre_commit_runs_what_make_lint_runs():
+    repo = PACKAGE.parents[1]
+    makefile = (repo / "Makefile").read_text().split("\nlint:", 1)[1].split("\n\n", 1)[0]
+    lint = [line.strip().replace("$(PY)", ".venv/bin/python") for line in makefile.splitlines()[1:]]
+    hooks = yaml.safe_load((repo / ".pre-commit-config.yaml").read_text())["repos"][0]["hooks"]
+    assert [hook["entry"] for hook in hooks] == lint

@@ -66,7 +66,7 @@ def _report(name: str, outcomes: Counter) -> Counter:
     for (_, outcome), n in outcomes.items():
         totals[outcome] += n
     rows = sorted(outcomes.items())
-    print(f"\n{name}: {sum(totals.values())} mutations, {dict(totals)}; per kind: {dict(rows)}")
+    print(f"\n{name}: {sum(totals.values())} mutations, {dict(totals)}; per kind: {dict(rows)}")  # noqa: T201 - the fuzz report (pytest -s)
     assert sum(totals.values()) == N_MUTATIONS >= 500
     assert totals["raised"] > 0 and totals["original"] > 0
     return totals

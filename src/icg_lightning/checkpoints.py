@@ -43,7 +43,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as error:  # noqa: BLE001 - torch raises many types for a corrupt file
+    except Exception as error:  # torch raises many types for a corrupt file
         raise CheckpointError(
             f"cannot read checkpoint {path}: {type(error).__name__}: {error} (the file is "
             f"truncated or corrupt: use another checkpoint, e.g. the run's last.ckpt)"

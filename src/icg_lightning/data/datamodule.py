@@ -45,7 +45,7 @@ from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-import lightning as L
+import lightning.pytorch as pl
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
@@ -246,7 +246,7 @@ def _accepts(factory: Callable[..., object], name: str) -> bool:
         return False
 
 
-class StereoDataModule(L.LightningDataModule):
+class StereoDataModule(pl.LightningDataModule):
     """Train / val / test loaders over stereo datasets that follow the sample contract.
 
     Args:

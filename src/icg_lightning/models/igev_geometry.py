@@ -68,7 +68,7 @@ class BasicConvIN(nn.Module):
         super().__init__()
         conv = nn.ConvTranspose2d if deconv else nn.Conv2d
         self.conv = conv(in_channels, out_channels, bias=False, **conv_kwargs)
-        self.IN = nn.InstanceNorm2d(out_channels)  # noqa: N815 - official attribute name
+        self.IN = nn.InstanceNorm2d(out_channels)  # the official attribute name (checkpoint keys)
 
     def forward(self, x: Tensor) -> Tensor:
         return F.leaky_relu(self.IN(self.conv(x)))
