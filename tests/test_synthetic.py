@@ -179,7 +179,7 @@ def test_concurrent_generation_into_one_root(tmp_path, monkeypatch):
     # Runs of a sweep or a study started together: one generates, the others wait for it.
     import threading
 
-    import icg_lightning.data.synthetic as synthetic
+    import icg_lightning.data.synthetic.writer as synthetic
 
     made = []
     real_make_pair = synthetic.make_pair
