@@ -158,5 +158,6 @@ def make_pair(
     x_r = xs - left_d
     k_r, _, _ = _front(layers, x_r, ys, right_view=True)
     out["occ_left"] = (x_r < 0) | (k_r != left_k)
-    assert out["disp_left"].min() > 0 and out["disp_right"].min() > 0
+    if out["disp_left"].min() <= 0 or out["disp_right"].min() <= 0:  # the layers guarantee > 0
+        raise RuntimeError(f"make_pair({seed!r}) rendered a disparity <= 0: a renderer bug")
     return out
