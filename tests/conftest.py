@@ -12,7 +12,7 @@ from omegaconf import DictConfig
 
 from icg_lightning.utils import CONF_DIR
 
-# Small enough for CI's 2 cores; the same generator and reader as the embedded default.
+# Small enough to train in seconds; the same generator and reader as the embedded default.
 TINY_SYNTHETIC = [
     "data.prepare.num_train=6",
     "data.prepare.num_test=2",

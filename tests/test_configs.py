@@ -153,8 +153,9 @@ def test_remaining_groups_compose(tmp_path, group):
             trainer = hydra.utils.instantiate(cfg.trainer, logger=False, enable_checkpointing=False)
             assert trainer.max_epochs == cfg.trainer.max_epochs
         if group in ("logger", "callbacks") and cfg.get(group):
-            for node in cfg[group].values():
-                assert hydra.utils.instantiate(node) is not None
+            for key, node in cfg[group].items():
+                made = hydra.utils.instantiate(node)
+                assert type(made).__name__ == node._target_.rsplit(".", 1)[1], key
 
 
 @pytest.mark.parametrize("name", options("experiment"))

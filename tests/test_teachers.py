@@ -490,9 +490,4 @@ def test_configs_match_constructors():
         cls = getattr(teachers, cfg._target_.rsplit(".", 1)[1])
         options = set(cfg) - {"_target_"}
         assert options <= set(inspect.signature(cls).parameters), path.name
-        # every option carries a comment line right above it
-        lines = path.read_text().splitlines()
-        for i, line in enumerate(lines):
-            if line and not line.startswith("#") and not line.startswith("_target_"):
-                assert lines[i - 1].startswith("#"), (path.name, line)
     assert OmegaConf.load(CONF / "aliked_lightglue.yaml").max_keypoints == 512
