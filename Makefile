@@ -7,7 +7,7 @@ TORCH  ?= torch==2.13.0
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: install train test test-full lint format bench clean
+.PHONY: install train test test-full lint format speed clean
 
 install: $(STAMP)
 
@@ -38,8 +38,8 @@ format: $(STAMP)
 	$(PY) -m ruff format src tests experiments
 	$(PY) -m ruff check --fix src tests experiments
 
-bench: $(STAMP)
-	$(PY) -m icg_lightning.bench $(ARGS)
+speed: $(STAMP)
+	$(PY) -m icg_lightning.speed $(ARGS)
 
 clean:
 	rm -rf logs outputs multirun .pytest_cache

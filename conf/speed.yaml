@@ -2,7 +2,7 @@
 # Times, on random input of the given size: the bare network's inference forward, one
 # training step of the baseline (icg=none, no teacher) and one with the chosen icg + teacher
 # (their ratio is the ICG training overhead), and the teacher alone. For peak memory, run it
-# under /usr/bin/time -v. Results go to bench.json in the run folder.
+# under /usr/bin/time -v. Results go to speed.json in the run folder.
 defaults:
   - _self_
   - model: gwcnet_cpu
@@ -11,7 +11,7 @@ defaults:
   - optim: cpu_default
   - paths: default
   - hydra: default
-task_name: bench
+task_name: speed
 device: cpu
 threads: null # torch.set_num_threads; null keeps the default
 batch_size: 2

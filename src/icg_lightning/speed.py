@@ -1,7 +1,7 @@
 """Speed benchmark of inference, training steps (with and without ICG) and the teacher.
 
-    python -m icg_lightning.bench model=gwcnet_g height=256 width=512 batch_size=1
-    /usr/bin/time -v python -m icg_lightning.bench ...     # peak memory
+    python -m icg_lightning.speed model=gwcnet_g height=256 width=512 batch_size=1
+    /usr/bin/time -v python -m icg_lightning.speed ...     # peak memory
 
 Inputs are random images with a random disparity map: the timings do not depend on content
 except the teacher's (keypoint counts), for which the random texture is a worst case.
@@ -49,7 +49,7 @@ def _train_step(module: StereoLitModule, optimizer: torch.optim.Optimizer, batch
     optimizer.step()
 
 
-def run_bench(cfg: DictConfig) -> dict[str, float]:
+def run_speed(cfg: DictConfig) -> dict[str, float]:
     """The benchmark's figures in seconds, keyed by stage."""
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.threads))
@@ -109,14 +109,14 @@ def run_bench(cfg: DictConfig) -> dict[str, float]:
     return results
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="bench")
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="speed")
 @entry_point
 def main(cfg: DictConfig) -> None:
-    results = run_bench(cfg)
+    results = run_speed(cfg)
     header = f"{cfg.model._target_.rsplit('.', 1)[-1]} {cfg.batch_size}x{cfg.height}x{cfg.width} {cfg.device} {cfg.precision} threads={torch.get_num_threads()}"
     lines = [header] + [f"  {k:24s} {v:12.4f}" for k, v in results.items()]
     print("\n".join(lines))  # noqa: T201 - the command's output
-    Path(cfg.paths.output_dir, "bench.json").write_text(json.dumps(results, indent=2))
+    Path(cfg.paths.output_dir, "speed.json").write_text(json.dumps(results, indent=2))
 
 
 if __name__ == "__main__":
