@@ -1,24 +1,32 @@
-# Speed benchmark: python -m icg_lightning.bench [model=gwcnet_g height=256 width=512 ...]
-# Times, on random input of the given size: the bare network's inference forward, one
-# training step of the baseline (icg=none, no teacher) and one with the chosen icg + teacher
-# (their ratio is the ICG training overhead), and the teacher alone. For peak memory, run it
-# under /usr/bin/time -v. Results go to speed.json in the run folder.
+# Speed and memory record: python -m icg_lightning.speed [models=[gwcnet_g] sizes=[[256,512]] ...]
+# For each model: the forward pass at each size, one training step with icg=none and with the
+# chosen icg + teacher (their ratio, and the teacher's time inside the ICG step), each with its
+# peak memory. One record goes to speed.json in the run folder and, as a Markdown block naming
+# the machine, is appended to results_md.
 defaults:
   - _self_
-  - model: gwcnet_cpu
   - teacher: aliked_lightglue
   - icg: full
   - optim: cpu_default
   - paths: default
   - hydra: default
 task_name: speed
-device: cpu
+# options of conf/model/; the paper-size networks are gwcnet_gc, gwcnet_g and igev_stereo
+models: [gwcnet_cpu, igev_cpu]
+sizes: [[256, 512], [384, 1248]] # forward input sizes [H, W] (multiples of 32 for IGEV)
+forward_batch: 1
+train_batch: 2 # the training-step comparison: train_batch x train_size
+train_size: [128, 256]
+stages: [forward, train]
+device: cpu # cpu | cuda
 threads: null # torch.set_num_threads; null keeps the default
-batch_size: 2
-height: 128
-width: 256
-warmup: 1
-repeats: 3
-precision: fp32 # fp32 | bf16 (autocast; on GPUs)
-stages: [inference, train_baseline, train_icg, teacher]
+warmup: 1 # untimed calls before the timed ones (compilation happens here with fast.compile)
+repeats: 5
+# Lightning's spelling of trainer.precision: 32-true | bf16-mixed (autocast to bfloat16)
+precision: 32-true
+fast: # as in conf/train.yaml (icg_lightning.train.apply_fast_paths)
+  channels_last: false
+  compile: false
 flush_denormals: true # false shows what denormal floats cost on the CPU (see utils.flush_denormals)
+results_md: ${paths.root_dir}/experiments/results/speed.md # null: only speed.json
+note: null # a line for the Markdown block (e.g. what else ran on the machine meanwhile)

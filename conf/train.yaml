@@ -33,6 +33,13 @@ init_from: null # start from these network weights (fine-tuning); a checkpoint o
 # the metric returned to a Hydra sweeper (Optuna etc.) and used for the best checkpoint
 optimized_metric: val/epe
 
+# GPU fast paths, each off by default and each checked against the plain path
+# (tests/test_fast_paths.py). Mixed precision is Lightning's own flag: trainer.precision=bf16-mixed
+# (the assignment and the ICG losses stay float32 under it).
+fast:
+  channels_last: false # 2-D convolutions of the network and the ICG heads in NHWC layout
+  compile: false # torch.compile the network's features() and decode() (state dict keys unchanged)
+
 module:
   _target_: icg_lightning.module.StereoLitModule
   net: ${model}

@@ -31,6 +31,7 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import IterableDataset
 
+from icg_lightning.icg.assignment import autocast_off, full_precision
 from icg_lightning.icg.losses import mutual_matches
 from icg_lightning.metrics import DisparityMetrics
 from icg_lightning.models import unary_features
@@ -169,8 +170,12 @@ class StereoLitModule(pl.LightningModule):
         left, right = batch["left"], batch["right"]
         feats_l, feats_r = self.net.features(left, right)
         out = dict(self.net.decode(feats_l, feats_r, left, right))
+        # In float32 under mixed precision, like the ICG losses (icg/assignment.py); in float32
+        # the predictions pass unchanged (the same tensors).
+        with autocast_off(left):
+            decoded = {k: _full_precision(v) for k, v in out.items()}
+            losses = {"disp": self.net.disparity_loss(decoded, batch["disp"], batch["valid"])}
         out["unary_l"], out["unary_r"] = unary_features(feats_l), unary_features(feats_r)
-        losses = {"disp": self.net.disparity_loss(out, batch["disp"], batch["valid"])}
         total = losses["disp"]
         stats: dict[str, Any] = {}
         if self.icg is not None:
@@ -252,10 +257,11 @@ class StereoLitModule(pl.LightningModule):
     # ------------------------------------------------------------------ evaluation
     @torch.no_grad()
     def predict_disparity(self, left: Tensor, right: Tensor) -> Tensor:
-        """The bare network on padded inputs; ``[B,1,H,W]`` at the input size."""
+        """The bare network on padded inputs; ``[B,1,H,W]`` at the input size, float32 (a
+        bfloat16 prediction under mixed precision is cast up before the metrics)."""
         padded_l, pads = pad_to_multiple(left, self.eval_pad_multiple)
         padded_r, _ = pad_to_multiple(right, self.eval_pad_multiple)
-        return unpad(self.net(padded_l, padded_r)["disp"], pads)
+        return full_precision(unpad(self.net(padded_l, padded_r)["disp"], pads))
 
     def _loader_names(self, stage: str) -> list[str] | None:
         datamodule = getattr(self.trainer, "datamodule", None) if self._trainer else None
@@ -529,6 +535,15 @@ class StereoLitModule(pl.LightningModule):
         experiment.add_image(
             f"{stage}/error", error_image(pred[0, 0], gt, valid), step, dataformats="HWC"
         )
+
+
+def _full_precision(value: Any) -> Any:
+    """A network output entry with its half-precision tensors (also inside lists) in float32."""
+    if isinstance(value, Tensor):
+        return full_precision(value)
+    if isinstance(value, (list, tuple)):
+        return type(value)(_full_precision(v) for v in value)
+    return value
 
 
 def _one_sample(batch: Mapping[str, Any], index: int) -> dict[str, Any]:

@@ -1,122 +1,484 @@
-"""Speed benchmark of inference, training steps (with and without ICG) and the teacher.
+"""Speed and memory of the networks, of a training step with and without ICG, and of the teacher.
 
-    python -m icg_lightning.speed model=gwcnet_g height=256 width=512 batch_size=1
-    /usr/bin/time -v python -m icg_lightning.speed ...     # peak memory
+    python -m icg_lightning.speed                                  # gwcnet_cpu and igev_cpu
+    python -m icg_lightning.speed models=[gwcnet_g,igev_stereo] sizes=[[256,512]]
+    python -m icg_lightning.speed device=cuda precision=bf16-mixed fast.channels_last=true
 
-Inputs are random images with a random disparity map: the timings do not depend on content
-except the teacher's (keypoint counts), for which the random texture is a worst case.
+For each model of ``models`` (options of ``conf/model/``):
+
+* the forward pass (eval mode, no grad, batch ``forward_batch``) at each of ``sizes``;
+* one training step (forward, losses, backward, optimizer step) on ``train_batch`` x
+  ``train_size`` with ``icg=none`` (no teacher) and with the configured ``icg`` + ``teacher``,
+  their ratio, and the time the teacher takes inside the ICG step.
+
+Each timing is ``warmup`` untimed calls then ``repeats`` timed ones: median, min, max and the
+quartiles are kept, with the first call's time (compilation with ``fast.compile``). Peak memory
+is measured around the same calls (:class:`PeakMemory`). The fast paths are those of training
+(:func:`icg_lightning.train.apply_fast_paths`) plus ``precision`` (Lightning's spelling).
+
+Everything goes into one record: ``speed.json`` in the run folder, and a Markdown block
+appended to ``results_md`` (``experiments/results/speed.md``) naming the machine. Inputs are
+random images with a random disparity map: timings do not depend on content, except the
+teacher's (it finds ``max_keypoints`` points on random texture, a worst case).
 """
 
 from __future__ import annotations
 
+import ctypes
+import datetime
 import json
 import logging
+import os
+import platform
+import statistics
+import sys
 import time
 from collections.abc import Callable
-from contextlib import nullcontext
+from contextlib import AbstractContextManager, nullcontext, suppress
 from pathlib import Path
+from typing import Any
 
 import hydra
 import torch
-from omegaconf import DictConfig
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from torch import nn
 
 from icg_lightning.module import StereoLitModule
-from icg_lightning.utils import entry_point, flush_denormals
+from icg_lightning.provenance import git_revision
+from icg_lightning.train import apply_fast_paths
+from icg_lightning.utils import CONF_DIR, entry_point, flush_denormals
 
 log = logging.getLogger(__name__)
 
+__all__ = [
+    "PeakMemory",
+    "machine_info",
+    "markdown_block",
+    "run_speed",
+    "timing_stats",
+    "write_record",
+]
 
-def _time(fn: Callable[[], object], warmup: int, repeats: int, device: torch.device) -> float:
-    """Median seconds of ``fn()`` over ``repeats`` runs after ``warmup`` runs."""
-    for _ in range(warmup):
-        fn()
+PRECISIONS = ("32-true", "bf16-mixed")
+
+
+# ---------------------------------------------------------------------------------- measuring
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timing_stats(times: list[float], first: float) -> dict[str, Any]:
+    """Median, spread and raw values (seconds) of ``times``; ``first`` is the first call's time."""
+    ordered = sorted(times)
+    if len(ordered) > 1:
+        q1, _, q3 = statistics.quantiles(ordered, n=4, method="inclusive")
+    else:
+        q1 = q3 = ordered[0]
+    return {
+        "median_s": statistics.median(ordered),
+        "min_s": ordered[0],
+        "max_s": ordered[-1],
+        "q1_s": q1,
+        "q3_s": q3,
+        "first_s": first,
+        "repeats": len(ordered),
+        "times_s": times,
+    }
+
+
+def _time(fn: Callable[[], object], warmup: int, repeats: int, device: torch.device) -> dict:
+    """``warmup`` untimed calls, then ``repeats`` timed calls of ``fn`` (at least one)."""
     times = []
-    for _ in range(repeats):
-        if device.type == "cuda":
-            torch.cuda.synchronize()
+    first = None
+    for i in range(warmup + max(repeats, 1)):
+        _sync(device)
         start = time.perf_counter()
         fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - start)
-    return sorted(times)[len(times) // 2]
+        _sync(device)
+        elapsed = time.perf_counter() - start
+        first = elapsed if first is None else first
+        if i >= warmup:
+            times.append(elapsed)
+    return timing_stats(times, first)
 
 
-def _train_step(module: StereoLitModule, optimizer: torch.optim.Optimizer, batch: dict) -> None:
-    losses, _, _ = module.compute_losses(batch)
-    optimizer.zero_grad(set_to_none=True)
+def _proc_status_kib(field: str) -> int | None:
+    """``VmRSS`` / ``VmHWM`` of this process in KiB, from ``/proc/self/status`` (Linux)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+class PeakMemory:
+    """Peak memory of the code run inside ``with PeakMemory(device) as peak:``.
+
+    On CUDA: ``torch.cuda.max_memory_allocated`` after ``reset_peak_memory_stats``, minus what
+    was allocated on entry (``delta_mb``); ``peak_mb`` is the absolute peak. Tensors only, not
+    the caching allocator's reserve.
+
+    On the CPU (Linux): the process's resident set. On entry, freed heap memory is returned to
+    the system (glibc ``malloc_trim``), then the kernel's high-water mark is reset to the
+    current resident size (``echo 5 > /proc/self/clear_refs``); on exit ``VmHWM`` is the peak
+    resident size inside the block: a fresh peak, not the process's lifetime one.
+    ``delta_mb = peak - resident size on entry``, what the block needed on top of what was
+    already resident (weights, inputs, the Python runtime). ``method`` says which was used;
+    without ``clear_refs`` it falls back to the lifetime ``VmHWM`` (``delta_mb`` then only
+    counts growth beyond the earlier peak: a lower bound).
+    """
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.peak_mb = self.delta_mb = float("nan")
+        self.method = ""
+
+    def __enter__(self) -> PeakMemory:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+            torch.cuda.reset_peak_memory_stats(self.device)
+            self._start = torch.cuda.memory_allocated(self.device)
+            self.method = "torch.cuda.max_memory_allocated - memory_allocated on entry"
+            return self
+        # glibc only; elsewhere the freed memory simply stays resident
+        with suppress(OSError, AttributeError):
+            ctypes.CDLL("libc.so.6").malloc_trim(0)
+        try:
+            Path("/proc/self/clear_refs").write_text("5")
+            self.method = "VmHWM after clear_refs reset - VmRSS on entry (after malloc_trim)"
+        except OSError:
+            self.method = "lifetime VmHWM - VmRSS on entry (lower bound: no clear_refs)"
+        self._start = (_proc_status_kib("VmRSS") or 0) * 1024
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+            peak = torch.cuda.max_memory_allocated(self.device)
+        else:
+            peak = (_proc_status_kib("VmHWM") or 0) * 1024
+        self.peak_mb = peak / 2**20
+        self.delta_mb = max(peak - self._start, 0) / 2**20
+
+    def record(self) -> dict[str, float]:
+        return {"peak_mb": self.peak_mb, "peak_delta_mb": self.delta_mb}
+
+
+def _precision_context(precision: str, device: torch.device) -> AbstractContextManager:
+    """What Lightning's ``trainer.precision`` wraps the forward in: autocast for bf16-mixed."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "bf16-mixed":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return nullcontext()
+
+
+def _random_batch(b: int, h: int, w: int, max_disp: int, device: torch.device) -> dict:
+    gen = torch.Generator().manual_seed(0)
+    batch = {
+        "left": torch.rand(b, 3, h, w, generator=gen),
+        "right": torch.rand(b, 3, h, w, generator=gen),
+        "disp": torch.rand(b, 1, h, w, generator=gen) * (max_disp - 1) + 0.5,
+    }
+    batch["valid"] = torch.ones_like(batch["disp"], dtype=torch.bool)
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+# ---------------------------------------------------------------------------------- stages
+def _forward(net: nn.Module, cfg: DictConfig, device: torch.device) -> dict[str, dict]:
+    """Forward time and peak memory at each of ``cfg.sizes`` (eval mode, no grad)."""
+    net.eval()
+    results = {}
+    for h, w in cfg.sizes:
+        batch = _random_batch(cfg.forward_batch, h, w, net.max_disp, device)
+        precision = _precision_context(cfg.precision, device)
+        with torch.no_grad(), PeakMemory(device) as memory, precision:
+            timing = _time(
+                lambda b=batch: net(b["left"], b["right"]), cfg.warmup, cfg.repeats, device
+            )
+        results[f"{h}x{w}"] = {**timing, **memory.record(), "memory_method": memory.method}
+        log.info("forward %dx%dx%d: %.3f s", cfg.forward_batch, h, w, timing["median_s"])
+    return results
+
+
+def _train_step(module: StereoLitModule, opt: torch.optim.Optimizer, batch: dict, ctx) -> None:
+    """One step as Lightning runs it: the losses under the precision context, backward outside."""
+    with ctx():
+        losses, _, _ = module.compute_losses(batch)
+    opt.zero_grad(set_to_none=True)
     losses["total"].backward()
-    optimizer.step()
+    opt.step()
 
 
-def run_speed(cfg: DictConfig) -> dict[str, float]:
-    """The benchmark's figures in seconds, keyed by stage."""
+def _time_train(
+    module: StereoLitModule, cfg: DictConfig, batch: dict, device: torch.device
+) -> dict[str, Any]:
+    opt = hydra.utils.instantiate(cfg.optim.optimizer)(params=module.parameters())
+    module.train()
+
+    def ctx() -> AbstractContextManager:
+        return _precision_context(cfg.precision, device)
+
+    with PeakMemory(device) as memory:
+        timing = _time(
+            lambda: _train_step(module, opt, batch, ctx), cfg.warmup, cfg.repeats, device
+        )
+    return {**timing, **memory.record(), "memory_method": memory.method}
+
+
+def _train(net: nn.Module, cfg: DictConfig, device: torch.device) -> dict[str, Any]:
+    """Training step with ``icg=none`` (``none``) and with ``cfg.icg`` + ``cfg.teacher``
+    (``icg``), their ratio ``icg_over_none`` (of the medians), the teacher's median time inside
+    the ICG step ``teacher_s`` and its median share of the step ``teacher_share``."""
+    h, w = cfg.train_size
+    batch = _random_batch(cfg.train_batch, h, w, net.max_disp, device)
+    baseline = StereoLitModule(net).to(device)
+    result: dict[str, Any] = {"batch": f"{cfg.train_batch}x{h}x{w}"}
+    result["none"] = _time_train(baseline, cfg, batch, device)
+    log.info("train step icg=none: %.3f s", result["none"]["median_s"])
+    if not (cfg.get("icg") and cfg.get("teacher")):
+        return result
+    teacher = hydra.utils.instantiate(cfg.teacher)
+    module = StereoLitModule(net, teacher=teacher, icg=hydra.utils.instantiate(cfg.icg))
+    module.to(device)
+    apply_fast_paths(module, cfg.fast)  # the heads' layout; the network is done already
+    # The teacher's time inside each step, from a timer around the module's own teacher call.
+    teacher_times: list[float] = []
+    run_teacher = module.run_teacher
+
+    def timed_teacher(left: torch.Tensor, right: torch.Tensor) -> dict:
+        _sync(device)
+        start = time.perf_counter()
+        out = run_teacher(left, right)
+        _sync(device)
+        teacher_times.append(time.perf_counter() - start)
+        return out
+
+    module.run_teacher = timed_teacher
+    result["icg"] = _time_train(module, cfg, batch, device)
+    kept = teacher_times[-result["icg"]["repeats"] :]  # the timed steps, warm-up dropped
+    shares = [t / s for t, s in zip(kept, result["icg"]["times_s"])]
+    result["icg_over_none"] = result["icg"]["median_s"] / result["none"]["median_s"]
+    result["teacher_s"] = statistics.median(kept)
+    result["teacher_share"] = statistics.median(shares)
+    result["icg_parameters"] = sum(p.numel() for p in module.icg.parameters())
+    result["max_keypoints"] = int(cfg.teacher.get("max_keypoints", 0))
+    log.info(
+        "train step with ICG: %.3f s (x%.2f), teacher %.3f s (%.0f %%)",
+        result["icg"]["median_s"],
+        result["icg_over_none"],
+        result["teacher_s"],
+        100 * result["teacher_share"],
+    )
+    return result
+
+
+# ---------------------------------------------------------------------------------- record
+def machine_info(device: torch.device) -> dict[str, Any]:
+    """CPU model (``/proc/cpuinfo``), cores, torch threads and version, the device's name."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "device": str(device),
+        "device_name": name,
+    }
+
+
+def _short(node: DictConfig | None) -> dict[str, Any] | None:
+    """A teacher / ICG config as the record keeps it: its class and its numeric settings."""
+    if not node:
+        return None
+    keep = {
+        k: v for k, v in node.items() if isinstance(v, (int, float)) and not isinstance(v, bool)
+    }
+    return {"target": node._target_, **keep}
+
+
+def run_speed(cfg: DictConfig, command: str | None = None) -> dict[str, Any]:
+    """Measure every model of ``cfg.models``; the record that ``speed.json`` holds.
+
+    ``command`` is written into the record (default: this process's ``sys.argv``).
+    """
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.threads))
     if cfg.get("flush_denormals", True):
         flush_denormals()
     device = torch.device(cfg.device)
-    b, h, w = cfg.batch_size, cfg.height, cfg.width
-    gen = torch.Generator().manual_seed(0)
-    net = hydra.utils.instantiate(cfg.model)
-    batch = {
-        "left": torch.rand(b, 3, h, w, generator=gen),
-        "right": torch.rand(b, 3, h, w, generator=gen),
-        "disp": torch.rand(b, 1, h, w, generator=gen) * (net.max_disp - 1) + 0.5,
-    }
-    batch["valid"] = torch.ones_like(batch["disp"], dtype=torch.bool)
-    batch = {k: v.to(device) for k, v in batch.items()}
-    autocast = (
-        torch.autocast(device.type, dtype=torch.bfloat16)
-        if cfg.precision == "bf16"
-        else nullcontext()
-    )
-    results: dict[str, float] = {}
+    _precision_context(cfg.precision, device)  # an unknown precision fails before any work
     stages = set(cfg.stages)
-    with autocast:
-        if "inference" in stages:
-            net.to(device).eval()
-            with torch.no_grad():
-                results["inference_s"] = _time(
-                    lambda: net(batch["left"], batch["right"]), cfg.warmup, cfg.repeats, device
-                )
-        net.train()
-        if "train_baseline" in stages:
-            module = StereoLitModule(net).to(device)
-            opt = hydra.utils.instantiate(cfg.optim.optimizer)(params=module.parameters())
-            results["train_step_baseline_s"] = _time(
-                lambda: _train_step(module, opt, batch), cfg.warmup, cfg.repeats, device
-            )
-        teacher = hydra.utils.instantiate(cfg.teacher) if cfg.get("teacher") else None
-        if "train_icg" in stages and cfg.get("icg") and teacher is not None:
-            module = StereoLitModule(net, teacher=teacher, icg=hydra.utils.instantiate(cfg.icg))
-            module.to(device)
-            opt = hydra.utils.instantiate(cfg.optim.optimizer)(params=module.parameters())
-            results["train_step_icg_s"] = _time(
-                lambda: _train_step(module, opt, batch), cfg.warmup, cfg.repeats, device
-            )
-            results["icg_parameters"] = float(sum(p.numel() for p in module.icg.parameters()))
-        if "teacher" in stages and teacher is not None:
-            teacher.to(device)
-            results["teacher_s"] = _time(
-                lambda: teacher(batch["left"], batch["right"]), cfg.warmup, cfg.repeats, device
-            )
-    results["net_parameters"] = float(sum(p.numel() for p in net.parameters()))
-    if "train_step_icg_s" in results and "train_step_baseline_s" in results:
-        results["icg_overhead_ratio"] = (
-            results["train_step_icg_s"] / results["train_step_baseline_s"]
+    unknown = stages - {"forward", "train"}
+    if unknown:
+        raise ValueError(f"unknown stages {sorted(unknown)}: choose from forward, train")
+    record: dict[str, Any] = {
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "command": command or " ".join(sys.argv),
+        "git": git_revision(),
+        "machine": machine_info(device),
+        "fast_paths": {
+            "precision": cfg.precision,
+            "channels_last": bool(cfg.fast.channels_last),
+            "compile": bool(cfg.fast.compile),
+        },
+        "settings": {
+            "warmup": cfg.warmup,
+            "repeats": cfg.repeats,
+            "forward_batch": cfg.forward_batch,
+            "sizes": [list(s) for s in cfg.sizes],
+            "train_batch": cfg.train_batch,
+            "train_size": list(cfg.train_size),
+            "stages": sorted(stages),
+            "flush_denormals": bool(cfg.get("flush_denormals", True)),
+            "teacher": _short(cfg.get("teacher")),
+            "icg": _short(cfg.get("icg")),
+            "inputs": "random images and disparities (worst case for the teacher's keypoints)",
+        },
+        "note": cfg.get("note"),
+        "models": {},
+    }
+    for name in cfg.models:
+        path = CONF_DIR / "model" / f"{name}.yaml"
+        if not path.is_file():
+            options = sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml"))
+            raise ValueError(f"unknown model {name!r}: choose from {options}")
+        log.info("model %s", name)
+        torch.manual_seed(0)
+        model_cfg = OmegaConf.load(path)
+        net = hydra.utils.instantiate(model_cfg).to(device)
+        apply_fast_paths(StereoLitModule(net), cfg.fast)  # the network, as train.build does
+        entry: dict[str, Any] = {
+            "target": model_cfg._target_,
+            "parameters": sum(p.numel() for p in net.parameters()),
+        }
+        if "forward" in stages:
+            entry["forward"] = _forward(net, cfg, device)
+        if "train" in stages:
+            entry["train_step"] = _train(net, cfg, device)
+        record["models"][name] = entry
+    methods = {
+        timing["memory_method"]
+        for entry in record["models"].values()
+        for timing in [*entry.get("forward", {}).values(), *entry.get("train_step", {}).values()]
+        if isinstance(timing, dict) and "memory_method" in timing
+    }
+    record["memory_method"] = "; ".join(sorted(methods))
+    return record
+
+
+def _cell(timing: dict[str, Any]) -> str:
+    return f"{timing['median_s']:.3f} [{timing['min_s']:.3f}-{timing['max_s']:.3f}]"
+
+
+def markdown_block(record: dict[str, Any]) -> str:
+    """The record as a Markdown block: a heading naming the machine, then a table per stage."""
+    m, fast, s = record["machine"], record["fast_paths"], record["settings"]
+    revision = (record["git"].get("commit") or "unknown")[:10]
+    if record["git"].get("dirty"):
+        revision += " (with uncommitted changes)"
+    lines = [
+        f"## {record['date']}, {m['device']}: {m['device_name']}",
+        "",
+        f"- machine: {m['cpu']}, {m['cores']} cores, {m['threads']} torch threads, "
+        f"device `{m['device']}` ({m['device_name']}), torch {m['torch']}, Python {m['python']}",
+        f"- fast paths: precision `{fast['precision']}`, channels_last "
+        f"{'on' if fast['channels_last'] else 'off'}, compile {'on' if fast['compile'] else 'off'}",
+        f"- {s['warmup']} warm-up + {s['repeats']} timed calls each; seconds as median "
+        f"[min-max]; git {revision}",
+        f"- command: `{record['command']}`",
+    ]
+    if s["icg"] and s["teacher"]:
+        weights = ", ".join(f"{k} {v:g}" for k, v in s["icg"].items() if k.startswith("lambda"))
+        lines.append(
+            f"- ICG step: {s['icg']['target'].rsplit('.', 1)[-1]} ({weights}), teacher "
+            f"{s['teacher']['target'].rsplit('.', 1)[-1]} at K = {s['teacher'].get('max_keypoints')}"
         )
-    return results
+    if record.get("note"):
+        lines.append(f"- note: {record['note']}")
+    models = record["models"]
+    sizes = [f"{h}x{w}" for h, w in s["sizes"]]
+    if any("forward" in e for e in models.values()):
+        head = " | ".join(f"forward {s['forward_batch']}x{size} (s) | peak +MB" for size in sizes)
+        lines += ["", f"| model | parameters | {head} |", "|---|---|" + "---|---|" * len(sizes)]
+        for name, entry in models.items():
+            if "forward" not in entry:
+                continue
+            cells = " | ".join(
+                f"{_cell(f)} | {f['peak_delta_mb']:.0f}" for f in entry["forward"].values()
+            )
+            lines.append(f"| `{name}` | {entry['parameters']:,} | {cells} |")
+    if any("train_step" in e for e in models.values()):
+        lines += [
+            "",
+            "| model | train step | `icg=none` (s) | ICG (s) | ICG / none | teacher in ICG step (s) "
+            "| teacher share | peak +MB none / ICG |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for name, entry in models.items():
+            t = entry.get("train_step")
+            if t is None:
+                continue
+            if "icg" in t:
+                lines.append(
+                    f"| `{name}` | {t['batch']} | {_cell(t['none'])} | {_cell(t['icg'])} | "
+                    f"{t['icg_over_none']:.2f} | {t['teacher_s']:.3f} | "
+                    f"{100 * t['teacher_share']:.0f} % | "
+                    f"{t['none']['peak_delta_mb']:.0f} / {t['icg']['peak_delta_mb']:.0f} |"
+                )
+            else:
+                lines.append(
+                    f"| `{name}` | {t['batch']} | {_cell(t['none'])} | – | – | – | – | "
+                    f"{t['none']['peak_delta_mb']:.0f} / – |"
+                )
+    lines += ["", f"Peak memory (+MB): {record['memory_method']}.", ""]
+    return "\n".join(lines)
+
+
+_MD_HEADER = """# Speed records (`python -m icg_lightning.speed`, `make speed`)
+
+One block per run, newest last, each naming its machine. Every figure of a block is also in that
+run's `speed.json`. Inputs are random images (the teacher then finds its maximum number of
+keypoints: a worst case for the ICG step). "peak +MB" is the peak memory of the measured calls
+above what was resident before them (method under each block).
+
+"""
+
+
+def write_record(
+    record: dict[str, Any], out_dir: str | Path, results_md: str | Path | None
+) -> None:
+    """``speed.json`` in ``out_dir``; the Markdown block appended to ``results_md`` (if any)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "speed.json").write_text(json.dumps(record, indent=2))
+    if results_md:
+        path = Path(results_md)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        text = path.read_text() if path.is_file() else _MD_HEADER
+        path.write_text(text.rstrip("\n") + "\n\n" + markdown_block(record))
 
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="speed")
 @entry_point
 def main(cfg: DictConfig) -> None:
-    results = run_speed(cfg)
-    header = f"{cfg.model._target_.rsplit('.', 1)[-1]} {cfg.batch_size}x{cfg.height}x{cfg.width} {cfg.device} {cfg.precision} threads={torch.get_num_threads()}"
-    lines = [header] + [f"  {k:24s} {v:12.4f}" for k, v in results.items()]
-    print("\n".join(lines))  # noqa: T201 - the command's output
-    Path(cfg.paths.output_dir, "speed.json").write_text(json.dumps(results, indent=2))
+    overrides = HydraConfig.get().overrides.task
+    record = run_speed(cfg, " ".join(["python -m icg_lightning.speed", *overrides]))
+    write_record(record, cfg.paths.output_dir, cfg.get("results_md"))
+    print(markdown_block(record))  # noqa: T201 - the command's output
 
 
 if __name__ == "__main__":

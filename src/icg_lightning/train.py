@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,7 @@ import hydra
 import lightning.pytorch as pl
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torch import nn
 
 from icg_lightning.callbacks import find_last_checkpoint
 from icg_lightning.checkpoints import load_checkpoint, network_state_dict
@@ -37,6 +39,62 @@ from icg_lightning.utils import (
 )
 
 log = logging.getLogger(__name__)
+
+
+def channels_last_(module: nn.Module) -> nn.Module:
+    """Store the weight of every 2-D convolution of ``module`` in channels_last (NHWC) layout.
+
+    In place; returns ``module``. cuDNN and oneDNN give a channels_last output when either the
+    input or the weight is channels_last, so the 2-D layers run NHWC from the first convolution
+    on without touching the inputs (on the CPU the tests see the unary features come out NHWC);
+    later ops accept either layout. 3-D convolutions (5-D
+    weights, the cost-volume aggregation) are left as they are: only the 2-D parts change.
+    Values are the same up to the reduction order of the convolution kernels.
+    """
+    for layer in module.modules():
+        if isinstance(layer, (nn.Conv2d, nn.ConvTranspose2d)):
+            layer.to(memory_format=torch.channels_last)
+    return module
+
+
+def compile_network(net: nn.Module, **options: Any) -> nn.Module:
+    """``torch.compile`` the network's ``features`` and ``decode`` in place; returns ``net``.
+
+    The LightningModule calls these two methods in training and ``net(...)``, their
+    composition, in evaluation, so compiling the methods covers both; compiling the module
+    would only cover ``forward``. The parameters stay the module's own: the state dict keeps its
+    keys (no ``_orig_mod.`` prefix), so checkpoints and exported weights load into the plain
+    network. Compilation happens at the first call of each input shape and mode (train/eval).
+    A second call leaves a compiled network as it is.
+
+    Args:
+        net: a network of the model contract (``docs/contracts.md``).
+        **options: passed to ``torch.compile`` (``mode``, ``backend``, ...).
+    """
+    if getattr(net, "compiled_methods", False):
+        return net
+    net.features = torch.compile(net.features, **options)
+    net.decode = torch.compile(net.decode, **options)
+    net.compiled_methods = True
+    return net
+
+
+def apply_fast_paths(module: pl.LightningModule, fast: Mapping[str, Any] | None) -> None:
+    """Apply the ``fast`` config node to a :class:`~icg_lightning.module.StereoLitModule`.
+
+    ``fast.channels_last``: :func:`channels_last_` on the network and the ICG heads;
+    ``fast.compile``: :func:`compile_network` on the network (not the heads, whose keypoint
+    counts change every batch). Mixed precision is Lightning's own ``trainer.precision``. Both
+    off (the default) leaves the module untouched; ``tests/test_fast_paths.py`` compares each
+    path with the plain one.
+    """
+    fast = fast or {}
+    if fast.get("channels_last"):
+        channels_last_(module.net)
+        if module.icg is not None:
+            channels_last_(module.icg)
+    if fast.get("compile"):
+        compile_network(module.net)
 
 
 def build(cfg: DictConfig) -> tuple[pl.LightningDataModule, pl.LightningModule]:
@@ -77,6 +135,7 @@ def build(cfg: DictConfig) -> tuple[pl.LightningDataModule, pl.LightningModule]:
         weights = network_state_dict(load_checkpoint(cfg.init_from))
         module.net.load_state_dict(weights, strict=True)
         log.info("network initialised from %s", cfg.init_from)
+    apply_fast_paths(module, cfg.get("fast"))  # draws no random numbers
     if seed is not None:
         pl.seed_everything(seed, workers=True)
     return datamodule, module

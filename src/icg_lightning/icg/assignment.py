@@ -16,18 +16,72 @@ Two forms, both in log space and both masking padded keypoints:
 Padded rows/columns come back as ``-inf`` (probability 0, as in the teacher contract), the
 dustbin-dustbin corner too (no loss reads it). Inside the iterations padded entries hold a large
 finite negative instead of ``-inf``: an all ``-inf`` logsumexp has a NaN gradient.
+
+Under mixed precision (``trainer.precision=bf16-mixed``) both run in float32 (:func:`in_float32`):
+bfloat16 keeps 8 bits of mantissa, too few for twenty rounds of logsumexp normalisation, and the
+losses compare these log-probabilities with the teacher's float32 ones.
 """
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
-__all__ = ["augment_with_dustbins", "log_dual_softmax", "log_sinkhorn", "pair_mask"]
+__all__ = [
+    "augment_with_dustbins",
+    "autocast_off",
+    "full_precision",
+    "in_float32",
+    "log_dual_softmax",
+    "log_sinkhorn",
+    "pair_mask",
+]
 
 # The log-score of a masked entry, the one value every function of the heads fills with:
 # exp(-1e4) is 0 in float32/float64, and 1e4 is far above any score the decoders produce.
 _FILL = -1.0e4
+
+_HALF_TYPES = (torch.float16, torch.bfloat16)
+
+
+def full_precision(x: Tensor) -> Tensor:
+    """``x`` cast to float32 if it is a half type (what autocast produces), else ``x`` itself.
+
+    float32 and float64 tensors come back unchanged (the same object: no copy, no autograd
+    node), so the float32 path computes exactly what it computed before, and float64 tests
+    (gradcheck) keep their precision.
+    """
+    return x.float() if x.dtype in _HALF_TYPES else x
+
+
+def autocast_off(x: Tensor) -> torch.autocast:
+    """A region where autocast is disabled on ``x``'s device, so ops run in their inputs' dtype.
+
+    Outside autocast (the float32 path) it changes nothing.
+    """
+    return torch.autocast(x.device.type, enabled=False)
+
+
+def in_float32(fn: Callable[..., Tensor]) -> Callable[..., Tensor]:
+    """Run ``fn`` with autocast off and its half-precision tensor arguments cast to float32.
+
+    For the computations that must not run in bfloat16 under ``bf16-mixed``: the assignment and
+    the ICG losses. Other arguments (bool masks, float32 / float64 tensors, numbers) are passed
+    as they are, so without autocast the call is exactly ``fn(*args, **kwargs)``.
+    """
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        tensors = [a for a in (*args, *kwargs.values()) if isinstance(a, Tensor)]
+        args = tuple(full_precision(a) if isinstance(a, Tensor) else a for a in args)
+        kwargs = {k: full_precision(v) if isinstance(v, Tensor) else v for k, v in kwargs.items()}
+        with autocast_off(tensors[0]):
+            return fn(*args, **kwargs)
+
+    return wrapped
 
 
 def pair_mask(mask_l: Tensor, mask_r: Tensor) -> Tensor:
@@ -56,6 +110,7 @@ def augment_with_dustbins(scores: Tensor, bin_score: Tensor, valid: Tensor) -> T
     return augmented.masked_fill(~valid, _FILL)
 
 
+@in_float32
 def log_sinkhorn(
     scores: Tensor, bin_score: Tensor, mask_l: Tensor, mask_r: Tensor, iters: int = 20
 ) -> Tensor:
@@ -73,7 +128,8 @@ def log_sinkhorn(
         iters: Sinkhorn iterations (every one is kept for backprop: memory grows with it).
 
     Returns:
-        ``log P'`` ``[B, K+1, N+1]``, ``-inf`` on padded rows/cols and on the corner.
+        ``log P'`` ``[B, K+1, N+1]``, ``-inf`` on padded rows/cols and on the corner; float32
+        (or float64) whatever the dtype of ``scores``.
     """
     valid = pair_mask(mask_l, mask_r)
     couplings = augment_with_dustbins(scores, bin_score, valid)
@@ -95,6 +151,7 @@ def log_sinkhorn(
     return _finalise(log_p, valid)
 
 
+@in_float32
 def log_dual_softmax(scores: Tensor, bin_score: Tensor, mask_l: Tensor, mask_r: Tensor) -> Tensor:
     """Dual softmax over the dustbin-augmented scores, padding-aware.
 
@@ -107,7 +164,8 @@ def log_dual_softmax(scores: Tensor, bin_score: Tensor, mask_l: Tensor, mask_r: 
         mask_l, mask_r: ``[B, K]``, ``[B, N]`` bool, True for real keypoints.
 
     Returns:
-        ``log P'`` ``[B, K+1, N+1]``, ``-inf`` on padded rows/cols and on the corner.
+        ``log P'`` ``[B, K+1, N+1]``, ``-inf`` on padded rows/cols and on the corner; float32
+        (or float64) whatever the dtype of ``scores``.
     """
     valid = pair_mask(mask_l, mask_r)
     augmented = augment_with_dustbins(scores, bin_score, valid)

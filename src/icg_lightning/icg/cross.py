@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .assignment import log_dual_softmax, log_sinkhorn
+from .assignment import autocast_off, full_precision, in_float32, log_dual_softmax, log_sinkhorn
 
 __all__ = [
     "AttentionBlock",
@@ -43,6 +43,7 @@ __all__ = [
 ]
 
 
+@in_float32
 def sample_descriptors(feats: Tensor, keypoints: Tensor, stride: int) -> Tensor:
     """Bilinear descriptors of ``feats`` at keypoints given in input pixels.
 
@@ -58,7 +59,9 @@ def sample_descriptors(feats: Tensor, keypoints: Tensor, stride: int) -> Tensor:
         stride: ``s``.
 
     Returns:
-        ``[B, K, C]`` descriptors (differentiable w.r.t. ``feats``).
+        ``[B, K, C]`` descriptors (differentiable w.r.t. ``feats``). Sampled in float32 under
+        mixed precision (:func:`~.assignment.in_float32`): bfloat16 rounds a grid coordinate in
+        ``[-1, 1]`` by up to ``2^-9``, 0.3 of a cell on a 312-cell-wide map (1248 px, stride 4).
     """
     _, _, h, w = feats.shape
     size = keypoints.new_tensor([w * stride, h * stride])
@@ -185,8 +188,9 @@ class CosineAssignment(nn.Module):
         """``log P'`` ``[B, K+1, N+1]`` (dustbin last); arguments as :meth:`AttentionDecoder.forward`."""
         desc_l = sample_descriptors(feats_l, kpts_l, stride) * mask_l[..., None]
         desc_r = sample_descriptors(feats_r, kpts_r, stride) * mask_r[..., None]
-        cosine = F.normalize(desc_l, dim=-1) @ F.normalize(desc_r, dim=-1).transpose(1, 2)
-        scores = cosine / self.log_temperature.exp()
+        with autocast_off(desc_l):  # the scores feed the assignment: float32 (assignment.py)
+            cosine = F.normalize(desc_l, dim=-1) @ F.normalize(desc_r, dim=-1).transpose(1, 2)
+            scores = cosine / self.log_temperature.exp()
         return log_dual_softmax(scores, self.bin_score, mask_l, mask_r)
 
 
@@ -257,8 +261,11 @@ class AttentionDecoder(nn.Module):
         for self_block, cross_block in zip(self.self_blocks, self.cross_blocks):
             x_l, x_r = self_block(x_l, x_l, mask_l), self_block(x_r, x_r, mask_r)
             x_l, x_r = cross_block(x_l, x_r, mask_r), cross_block(x_r, x_l, mask_l)
-        d_l, d_r = self.final_proj(x_l), self.final_proj(x_r)
-        scores = d_l @ d_r.transpose(1, 2) / math.sqrt(self.dim)
+        # The final projection and the scores in float32 under mixed precision, as the
+        # assignment that reads them (assignment.py); the attention layers above may be bf16.
+        with autocast_off(x_l):
+            d_l, d_r = self.final_proj(full_precision(x_l)), self.final_proj(full_precision(x_r))
+            scores = d_l @ d_r.transpose(1, 2) / math.sqrt(self.dim)
         return log_sinkhorn(scores, self.bin_score, mask_l, mask_r, self.sinkhorn_iters)
 
     def _embed(

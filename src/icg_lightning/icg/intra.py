@@ -21,6 +21,8 @@ import torch
 from kornia.losses import binary_focal_loss_with_logits
 from torch import Tensor, nn
 
+from .assignment import in_float32
+
 __all__ = [
     "INTRA_TARGETS",
     "FOCAL_NORMALIZATIONS",
@@ -100,6 +102,7 @@ class IntraDecoder(nn.Module):
         return self.shuffle(self.head(self.blocks(feats)))
 
 
+@in_float32
 def focal_loss(
     logits: Tensor,
     target: Tensor,
@@ -127,7 +130,10 @@ def focal_loss(
             independent of how sparse the map is.
 
     Returns:
-        Scalar: the mean over the batch of each image's normalised sum.
+        Scalar: the mean over the batch of each image's normalised sum. Computed in float32
+        under mixed precision (:func:`~.assignment.in_float32`): the decoder's bfloat16 logits
+        are cast up, since the loss is a mean over every pixel of mostly tiny terms (the easy
+        negatives' ``(1 - p_t)^gamma log(p_t)``), which bfloat16 sums badly.
     """
     if logits.shape != target.shape:
         raise ValueError(

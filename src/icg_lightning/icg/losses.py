@@ -8,6 +8,9 @@ safe with ``-inf`` on padding: masked entries are replaced (``torch.where``) bef
 Batch reduction: each loss is computed per image and then averaged over the images that have at
 least one term (an image without keypoints, or without any GT label, neither adds nor dilutes).
 When no image has a term the result is a zero that still belongs to the graph.
+
+Under mixed precision both losses run in float32 (:func:`~.assignment.in_float32`): a bfloat16
+KL or NLL of near-one probabilities loses the small differences its gradient is made of.
 """
 
 from __future__ import annotations
@@ -15,11 +18,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .assignment import _FILL, pair_mask
+from .assignment import _FILL, in_float32, pair_mask
 
 __all__ = ["cross_hard_loss", "cross_soft_loss", "match_precision_recall", "mutual_matches"]
 
 
+@in_float32
 def cross_soft_loss(
     log_p: Tensor, reference: Tensor, mask_l: Tensor, mask_r: Tensor, eps: float = 1e-12
 ) -> Tensor:
@@ -37,7 +41,7 @@ def cross_soft_loss(
         eps: guards the normalisation of an all-zero teacher row (its KL is then 0).
 
     Returns:
-        Scalar.
+        Scalar, float32 (or float64).
     """
     _check_layout(log_p, reference, mask_l, mask_r)
     valid = pair_mask(mask_l, mask_r)
@@ -57,6 +61,7 @@ def cross_soft_loss(
     return _mean_over_images(rows + cols, (m > 0) | (n > 0), safe_log)
 
 
+@in_float32
 def cross_hard_loss(log_p: Tensor, target: Tensor) -> Tensor:
     """Paper eq. 3: balanced NLL over GT matches, unmatched-left and unmatched-right keypoints.
 
@@ -69,7 +74,7 @@ def cross_hard_loss(log_p: Tensor, target: Tensor) -> Tensor:
             ``K x N`` block, unmatched-left in the last column, unmatched-right in the last row).
 
     Returns:
-        Scalar.
+        Scalar, float32 (or float64).
     """
     if target.shape != log_p.shape:
         raise ValueError(

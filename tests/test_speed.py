@@ -1,0 +1,163 @@
+"""``python -m icg_lightning.speed``: the record it writes (speed.json, the Markdown block).
+
+No timed assertion: the figures depend on the machine. The command runs once, in a tiny
+configuration (gwcnet_cpu, 32x64 inputs, one warm-up and two timed calls, K = 16 keypoints).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from conftest import compose_config
+from icg_lightning.speed import PeakMemory, markdown_block, run_speed, timing_stats
+
+TINY = [
+    "models=[gwcnet_cpu]",
+    "sizes=[[32,64]]",
+    "train_size=[32,64]",
+    "train_batch=1",
+    "warmup=1",
+    "repeats=2",
+    "teacher.max_keypoints=16",
+    "threads=1",
+]
+TIMING_KEYS = {"median_s", "min_s", "max_s", "q1_s", "q3_s", "first_s", "repeats", "times_s"}
+
+
+@pytest.fixture(scope="module")
+def speed_run(tmp_path_factory) -> tuple[dict, str, str]:
+    """One run of the command; ``results_md`` already holds an earlier block."""
+    root = tmp_path_factory.mktemp("speed")
+    md = root / "experiments" / "results" / "speed.md"
+    md.parent.mkdir(parents=True)
+    md.write_text("# Speed records\n\n## an earlier block\n")
+    run_dir = root / "run"
+    command = [
+        sys.executable,
+        "-m",
+        "icg_lightning.speed",
+        *TINY,
+        f"paths.root_dir={root}",
+        f"hydra.run.dir={run_dir}",
+        "note=a tiny test run",
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(command, cwd=root, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    record = json.loads((run_dir / "speed.json").read_text())
+    return record, md.read_text(), done.stdout
+
+
+def _check_timing(timing: dict) -> None:
+    assert set(timing) >= TIMING_KEYS
+    assert timing["repeats"] == 2 and len(timing["times_s"]) == 2
+    assert 0 < timing["min_s"] <= timing["q1_s"] <= timing["median_s"] <= timing["q3_s"]
+    assert timing["q3_s"] <= timing["max_s"] and timing["first_s"] > 0
+    assert timing["peak_mb"] > 0 and timing["peak_delta_mb"] >= 0
+    assert timing["memory_method"]
+
+
+def test_json_record_has_every_field(speed_run):
+    record, _, _ = speed_run
+    assert {"date", "command", "git", "machine", "fast_paths", "settings", "models"} <= set(record)
+    assert record["command"].startswith("python -m icg_lightning.speed models=[gwcnet_cpu]")
+    assert record["fast_paths"] == {
+        "precision": "32-true",
+        "channels_last": False,
+        "compile": False,
+    }
+    machine = record["machine"]
+    assert machine["threads"] == 1 and machine["torch"] == torch.__version__
+    assert machine["cpu"] and machine["device"] == "cpu" and machine["device_name"]
+    assert record["settings"]["teacher"]["max_keypoints"] == 16
+    assert "clear_refs" in record["memory_method"] or "lower bound" in record["memory_method"]
+    entry = record["models"]["gwcnet_cpu"]
+    assert entry["parameters"] == 1_074_096
+    assert set(entry["forward"]) == {"32x64"}
+    _check_timing(entry["forward"]["32x64"])
+    train = entry["train_step"]
+    assert train["batch"] == "1x32x64"
+    _check_timing(train["none"])
+    _check_timing(train["icg"])
+    ratio = train["icg"]["median_s"] / train["none"]["median_s"]
+    assert train["icg_over_none"] == pytest.approx(ratio, rel=1e-9)
+    assert 0 < train["teacher_s"] < train["icg"]["max_s"]
+    assert 0 < train["teacher_share"] < 1
+    assert train["icg_parameters"] > 0 and train["max_keypoints"] == 16
+
+
+def test_markdown_block_is_appended_and_names_the_machine(speed_run):
+    record, text, stdout = speed_run
+    assert text.startswith("# Speed records\n\n## an earlier block\n")  # kept
+    block = text[text.index("## an earlier block") + len("## an earlier block") :]
+    assert block.count("\n## ") == 1  # exactly one new block
+    assert record["machine"]["cpu"] in block and f"torch {torch.__version__}" in block
+    assert "1 torch threads" in block and "note: a tiny test run" in block
+    assert "| `gwcnet_cpu` | 1,074,096 |" in block
+    assert (
+        f"| `gwcnet_cpu` | 1x32x64 | {record['models']['gwcnet_cpu']['train_step']['none']['median_s']:.3f}"
+        in block
+    )
+    assert block.strip() in stdout  # the command prints the same block
+
+
+def test_timing_stats_quartiles():
+    stats = timing_stats([5.0, 1.0, 3.0, 2.0, 4.0], first=9.0)
+    assert (stats["min_s"], stats["q1_s"], stats["median_s"]) == (1.0, 2.0, 3.0)
+    assert (stats["q3_s"], stats["max_s"], stats["first_s"]) == (4.0, 5.0, 9.0)
+    one = timing_stats([0.5], first=0.7)
+    assert one["q1_s"] == one["median_s"] == one["q3_s"] == 0.5
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="reads /proc (Linux)")
+def test_peak_memory_sees_a_fresh_allocation():
+    with PeakMemory(torch.device("cpu")) as memory:
+        block = torch.ones(64, 2**20 // 4)  # 64 MiB, every page touched
+        del block
+    assert memory.delta_mb > 48, memory.method
+    with PeakMemory(torch.device("cpu")) as again:  # a fresh peak: the block above is gone
+        pass
+    assert again.delta_mb < 16
+
+
+def test_unknown_model_and_precision_are_named(tmp_path):
+    cfg = compose_config("speed", ["models=[nonsense]"], tmp_path)
+    with pytest.raises(ValueError, match="unknown model 'nonsense'.*gwcnet_cpu"):
+        run_speed(cfg)
+    cfg = compose_config("speed", ["precision=fp16"], tmp_path)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        run_speed(cfg)
+
+
+def test_markdown_without_icg_step():
+    record = {
+        "date": "d",
+        "command": "c",
+        "git": {"commit": None, "dirty": None},
+        "machine": dict.fromkeys(("cpu", "cores", "threads", "torch", "python", "device"), "x")
+        | {"device_name": "CPU X"},
+        "fast_paths": {"precision": "32-true", "channels_last": False, "compile": True},
+        "settings": {
+            "warmup": 0,
+            "repeats": 1,
+            "forward_batch": 1,
+            "sizes": [],
+            "icg": None,
+            "teacher": None,
+        },
+        "memory_method": "m",
+        "models": {"m": {"train_step": {"batch": "1x32x64", "none": _fake_timing()}}},
+    }
+    block = markdown_block(record)
+    assert "compile on" in block and "| `m` | 1x32x64 | 1.000 [1.000-1.000] | – |" in block
+
+
+def _fake_timing() -> dict:
+    return {"median_s": 1.0, "min_s": 1.0, "max_s": 1.0, "peak_delta_mb": 3.0}
