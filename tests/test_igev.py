@@ -17,7 +17,9 @@ from icg_lightning.models.backbones.mobilenetv2 import (
     select_feature_keys,
 )
 from icg_lightning.models.igev import IGEVStereo, convert_official_state_dict, igev_sequence_loss
-from icg_lightning.models.igev_geometry import CombinedGeoEncodingVolume, context_upsample
+from icg_lightning.models.igev.geometry import CombinedGeoEncodingVolume, context_upsample
+from icg_lightning.module import StereoLitModule
+from icg_lightning.padding import pad_to_multiple, unpad
 
 CPU_KW = {"max_disp": 96, "train_iters": 4, "valid_iters": 8, "hidden_dims": (64, 64, 64)}
 OVERFIT_EPE = 1.0  # px, after 200 steps of the CPU config on one pair (slow test)
@@ -164,17 +166,22 @@ def test_eval_odd_size_and_decode_equals_forward(tiny_net):
     net = tiny_net.eval()
     torch.manual_seed(1)
     left, right = torch.rand(1, 3, 45, 70), torch.rand(1, 3, 45, 70)
+    with pytest.raises(ValueError, match=r"divisible by 32, got 45x70"):
+        net(left, right)  # the network pads nothing: the LightningModule does
+    padded_l, pads = pad_to_multiple(left, 32)
+    padded_r, _ = pad_to_multiple(right, 32)
+    assert pads == (0, 26, 19, 0)  # to 64x96, on the top and the right
     with torch.no_grad():
-        out = net(left, right)
-        feats_l, feats_r = net.features(left, right)
-        again = net.decode(feats_l, feats_r, left, right)
-    assert set(out) == {"disp"}
-    assert out["disp"].shape == (1, 1, 45, 70)
+        out = net(padded_l, padded_r)
+        feats_l, feats_r = net.features(padded_l, padded_r)
+        again = net.decode(feats_l, feats_r, padded_l, padded_r)
+        predicted = StereoLitModule(net).predict_disparity(left, right)
+    assert set(out) == {"disp"} and set(feats_l) == {"unary", "pyramid", "stem_2x"}
     assert torch.equal(out["disp"], again["disp"])
-    # padded to 64x96 on the top/right: unary is the 1/4 of the padded image
+    assert predicted.shape == (1, 1, 45, 70)
+    assert torch.equal(predicted, unpad(out["disp"], pads))
     assert unary_features(feats_l).shape == (1, 96, 16, 24)
     assert unary_features(feats_r).shape == (1, 96, 16, 24)
-    assert feats_l["pads"] == (0, 26, 19, 0)
     assert feats_l["stem_2x"].shape == (1, 32, 32, 48)
 
 

@@ -11,10 +11,11 @@ via :func:`convert_official_state_dict`), eval and training outputs matched the 
 
 Choices where the official code leaves room:
 - Input is ``[0,1]`` RGB; the network maps it to ``2x-1`` (the official ``2*(x/255)-1``).
-- At eval, inputs are padded (replicate) on the top/right to a multiple of 32 and the prediction
-  is cropped back (the official pads symmetrically; the project's convention is top/right). In
-  training, H and W must already be multiples of 32 (a ``ValueError`` says so): padding there would
-  shift the features the ICG heads sample at keypoints.
+- H and W must be multiples of 32, in training and at eval alike (a ``ValueError`` says so), as
+  GwcNet refuses what it cannot take: padding is the caller's, in one place,
+  :meth:`icg_lightning.module.StereoLitModule.predict_disparity` (replicate, top/right, where the
+  official pads symmetrically). In training, padding would shift the features the ICG heads
+  sample at keypoints, so training crops are made to size instead.
 - ``freeze_bn`` keeps every ``BatchNorm2d`` in eval mode whenever ``.train()`` is called, exactly
   the layers the official ``freeze_bn()`` freezes; the 3D BatchNorms keep training, as there.
 """
@@ -22,18 +23,16 @@ Choices where the official code leaves room:
 from __future__ import annotations
 
 import logging
-import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..padding import pad_to_multiple, unpad
-from .backbones.mobilenetv2 import MobileNetV2Features, load_timm_weights
-from .blocks import build_gwc_volume, disparity_regression
-from .igev_geometry import (
+from ..backbones.mobilenetv2 import MobileNetV2Features, load_timm_weights
+from ..blocks import build_gwc_volume, disparity_regression
+from .geometry import (
     BasicConv,
     BasicConvIN,
     CombinedGeoEncodingVolume,
@@ -42,40 +41,13 @@ from .igev_geometry import (
     GuidedHourglass,
     context_upsample,
 )
-from .igev_update import BasicMultiUpdateBlock, MultiBasicEncoder
+from .update import BasicMultiUpdateBlock, MultiBasicEncoder
 
-__all__ = ["IGEVFeature", "IGEVStereo", "convert_official_state_dict", "igev_sequence_loss"]
+__all__ = ["IGEVFeature", "IGEVStereo", "igev_sequence_loss"]
 
 log = logging.getLogger(__name__)
 
 GWC_GROUPS = 8
-
-# Official ``feature.block<k>.<i>`` (slices of timm's stage list) -> timm stage index.
-_OFFICIAL_STAGE = {(0, 0): 0, (1, 0): 1, (2, 0): 2, (3, 0): 3, (3, 1): 4, (4, 0): 5}
-_OFFICIAL_BLOCK = re.compile(r"^feature\.block(\d)\.(\d)\.")
-
-
-def convert_official_state_dict(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
-    """Rename an official IGEV-Stereo checkpoint (e.g. ``sceneflow.pth``) to this module's keys.
-
-    Strips DataParallel's ``module.``; maps ``feature.conv_stem/bn1`` and ``feature.block<k>.<i>``
-    to ``feature.backbone.*`` (timm layout); drops ``*.norm3.*``, which the official
-    ``ResidualBlock`` stores twice (it is also ``downsample.1``). Everything else keeps its name.
-    """
-    out = {}
-    for key, value in state_dict.items():
-        key = key.removeprefix("module.")
-        if ".norm3." in key:
-            continue
-        for part in ("conv_stem.", "bn1."):
-            if key.startswith("feature." + part):
-                key = "feature.backbone." + key.removeprefix("feature.")
-        match = _OFFICIAL_BLOCK.match(key)
-        if match:
-            stage = _OFFICIAL_STAGE[(int(match[1]), int(match[2]))]
-            key = f"feature.backbone.blocks.{stage}." + key[match.end() :]
-        out[key] = value
-    return out
 
 
 def igev_sequence_loss(
@@ -251,16 +223,13 @@ class IGEVStereo(nn.Module):
             self.freeze_bn()
         return self
 
-    def _prepare(self, image: Tensor) -> tuple[Tensor, tuple[int, int, int, int]]:
+    def _check_size(self, image: Tensor) -> None:
         h, w = image.shape[-2:]
-        if self.training:
-            if h % self.pad_multiple or w % self.pad_multiple:
-                raise ValueError(
-                    f"IGEVStereo in training needs H and W divisible by {self.pad_multiple}, got "
-                    f"{h}x{w}: crop the training samples accordingly"
-                )
-            return image, (0, 0, 0, 0)
-        return pad_to_multiple(image, self.pad_multiple, mode="replicate")
+        if h % self.pad_multiple or w % self.pad_multiple:
+            raise ValueError(
+                f"IGEVStereo needs H and W divisible by {self.pad_multiple}, got {h}x{w}: crop the "
+                f"training samples, or pad (StereoLitModule.predict_disparity does at test time)"
+            )
 
     def features(self, left: Tensor, right: Tensor) -> tuple[dict, dict]:
         """Match features of both views.
@@ -269,13 +238,12 @@ class IGEVStereo(nn.Module):
             left, right: ``[B,3,H,W]`` in ``[0,1]``.
 
         Returns:
-            ``(feats_l, feats_r)``; both hold ``"unary"`` ``[B,96,H'/4,W'/4]`` (the ``desc(conv(.))``
-            features the volumes are built from; ``H', W'`` are the padded size at eval). The left
-            dict also holds ``"pyramid"`` (the 1/4..1/32 guidance maps), ``"stem_2x"``
-            ``[B,32,H'/2,W'/2]`` and ``"pads"`` (what was padded, ``F.pad`` order).
+            ``(feats_l, feats_r)``; both hold ``"unary"`` ``[B,96,H/4,W/4]`` (the ``desc(conv(.))``
+            features the volumes are built from). The left dict also holds ``"pyramid"`` (the
+            1/4..1/32 guidance maps) and ``"stem_2x"`` ``[B,32,H/2,W/2]``.
         """
-        left, pads = self._prepare(left)
-        right, _ = self._prepare(right)
+        self._check_size(left)
+        self._check_size(right)
         out = []
         for image in (left, right):
             image = 2 * image - 1
@@ -285,7 +253,6 @@ class IGEVStereo(nn.Module):
             out.append(
                 {"unary": self.desc(self.conv(pyramid[0])), "pyramid": pyramid, "stem_2x": stem_2x}
             )
-        out[0]["pads"] = pads
         return out[0], {"unary": out[1]["unary"]}
 
     def upsample_disp(self, disp: Tensor, mask_feat: Tensor, stem_2x: Tensor) -> Tensor:
@@ -306,8 +273,7 @@ class IGEVStereo(nn.Module):
         del right
         if iters is None:
             iters = self.train_iters if self.training else self.valid_iters
-        pads = feats_l["pads"]
-        image = 2 * F.pad(left, pads, mode="replicate") - 1 if any(pads) else 2 * left - 1
+        image = 2 * left - 1
         match_l, match_r = feats_l["unary"], feats_r["unary"]
         pyramid, stem_2x = feats_l["pyramid"], feats_l["stem_2x"]
 
@@ -346,10 +312,10 @@ class IGEVStereo(nn.Module):
                 preds.append(self.upsample_disp(disp, mask_feat, stem_2x))
 
         if not self.training:
-            return {"disp": unpad(preds[-1], pads)}
+            return {"disp": preds[-1]}
         spx = self.spx(self.spx_2(self.spx_4(pyramid[0]), stem_2x))
         init_up = context_upsample(init_disp * 4.0, F.softmax(spx, 1).float())
-        preds = [unpad(p, pads) for p in [init_up, *preds]]
+        preds = [init_up, *preds]
         return {"disp": preds[-1], "disp_preds": preds}
 
     def forward(self, left: Tensor, right: Tensor, iters: int | None = None) -> dict:
