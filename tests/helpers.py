@@ -1,9 +1,50 @@
-"""Helpers shared by several test files (fixtures live in ``conftest.py``)."""
+"""Helpers shared by the test files: config composition, the tiny data set, fixed batches.
+
+Fixtures live in ``conftest.py``; everything a test imports by name lives here.
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from omegaconf import DictConfig
 from skimage import data as skdata
+
+from icg_lightning.utils import CONF_DIR
+
+__all__ = ["CONF_DIR", "TEST_THREADS", "TINY_SYNTHETIC", "compose_config", "make_motorcycle_batch"]
+
+# torch threads of every test (conftest's autouse fixture sets them before each one). The
+# pinned study losses were recorded with 2: reductions sum in an order that depends on it.
+TEST_THREADS = 2
+
+# Small enough to train in seconds; the same generator and reader as the embedded default.
+TINY_SYNTHETIC = [
+    "data.prepare.num_train=6",
+    "data.prepare.num_test=2",
+    "data.prepare.height=64",
+    "data.prepare.width=128",
+    "data.prepare.max_disp=24",
+    "data.train_dataset.transform.height=64",
+    "data.train_dataset.transform.width=128",
+    "data.batch_size=2",
+    "data.num_workers=0",
+]
+
+
+def compose_config(
+    config_name: str, overrides: list[str], root: Path, data_dir: Path | None = None
+) -> DictConfig:
+    """Compose ``conf/<config_name>.yaml`` as the command line would, writing under ``root``."""
+    GlobalHydra.instance().clear()
+    paths = [f"paths.root_dir={root}", f"paths.output_dir={root / 'out'}"]
+    if data_dir is not None:
+        paths.append(f"paths.data_dir={data_dir}")
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose(config_name=config_name, overrides=paths + list(overrides))
 
 
 def make_motorcycle_batch() -> dict[str, torch.Tensor]:

@@ -17,8 +17,6 @@ from icg_lightning.data.augment import (
     resize_sparse_disparity,
 )
 
-torch.set_num_threads(2)
-
 
 def _sample(left, right, disp, valid, **extra) -> dict:
     meta = {"dataset": "t", "id": "0", "size": torch.tensor(list(left.shape[-2:]))}

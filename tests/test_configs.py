@@ -7,8 +7,9 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from conftest import CONF_DIR, compose_config
+from helpers import CONF_DIR, compose_config
 from icg_lightning.module import StereoLitModule
+from icg_lightning.utils import benchmark_config
 
 
 def options(group: str) -> list[str]:
@@ -258,3 +259,13 @@ def test_igev_data_recipes_are_their_base_plus_the_augmentor(tmp_path, name, bas
     plain["train_dataset"].pop("transform")
     assert variant == {**plain, "batch_size": 8}
     assert plain["batch_size"] == 16
+
+
+@pytest.mark.parametrize("name", ["sceneflow_igev", "kitti_mix_igev"])
+def test_benchmark_config_composes_options_that_are_diffs(tmp_path, name):
+    """`test_benchmarks=[sceneflow_igev]` reads the option through Hydra, defaults applied."""
+    cfg = compose_config("train", [], tmp_path)
+    data = benchmark_config(cfg, name)
+    assert "defaults" not in data and data.batch_size == 8
+    assert data.train_dataset.transform.crop_size == [320, 736]
+    assert data.root.startswith(str(tmp_path))  # ${paths.data_dir} resolved against the run

@@ -13,14 +13,13 @@ from icg_lightning.data.motorcycle import MotorcycleDataset
 from icg_lightning.data.sceneflow import SceneFlowDataset
 from icg_lightning.data.synthetic import ensure_synthetic
 from icg_lightning.data.transforms import CenterCrop, Compose, PadTo, RandomCrop
+from icg_lightning.utils import data_option_config
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "data"
 
 
 def data_cfg(name, data_dir, **overrides):
-    cfg = OmegaConf.create(
-        {"paths": {"data_dir": str(data_dir)}, "data": OmegaConf.load(CONF / f"{name}.yaml")}
-    )
+    cfg = OmegaConf.create({"paths": {"data_dir": str(data_dir)}, "data": data_option_config(name)})
     for key, value in overrides.items():
         OmegaConf.update(cfg, f"data.{key}", value)
     return cfg.data

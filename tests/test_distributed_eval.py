@@ -21,7 +21,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
-from conftest import compose_config
+from helpers import compose_config
 from icg_lightning.data.datamodule import StereoDataModule
 from icg_lightning.metrics import DisparityMetrics, disparity_metrics
 from icg_lightning.module import StereoLitModule, loader_batch_indices

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from hydra.errors import InstantiationException
 
-from conftest import compose_config
+from helpers import compose_config
 from icg_lightning.checkpoints import CheckpointError, load_checkpoint
 from icg_lightning.data.io import StereoFileError
 from icg_lightning.utils import entry_point, one_line, run_benchmarks, user_error

@@ -18,7 +18,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from conftest import compose_config
+from helpers import CONF_DIR, compose_config
 from icg_lightning.checkpoints import build_network, load_checkpoint
 from icg_lightning.export import (
     DEFAULT_FILENAMES,
@@ -32,7 +32,7 @@ from icg_lightning.export import (
     run_exported,
 )
 from icg_lightning.module import StereoLitModule
-from icg_lightning.utils import CONF_DIR, entry_point
+from icg_lightning.utils import entry_point
 
 TS_TOL = 1e-4
 ONNX_TOL = 0.05

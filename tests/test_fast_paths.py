@@ -29,14 +29,10 @@ from hydra.utils import instantiate
 from lightning.pytorch.plugins.precision import MixedPrecision
 from omegaconf import OmegaConf
 
-from conftest import TINY_SYNTHETIC, compose_config
-from helpers import make_motorcycle_batch
+from helpers import CONF_DIR, TINY_SYNTHETIC, compose_config, make_motorcycle_batch
 from icg_lightning.icg import ICGHeads
 from icg_lightning.module import StereoLitModule
 from icg_lightning.train import apply_fast_paths, build, channels_last_, compile_network, train
-from icg_lightning.utils import CONF_DIR
-
-torch.set_num_threads(1)
 
 # bf16 autocast against float32 on the fixed input, per network: (mean |diff| px, share of
 # pixels off by more than 1 px). Measured: GwcNet 0.55 px / 9.5 % (a random-init GwcNet has

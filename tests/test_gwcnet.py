@@ -22,8 +22,6 @@ from icg_lightning.models.blocks import (
 )
 from icg_lightning.models.gwcnet import GwcNet, strip_module_prefix
 
-torch.set_num_threads(2)
-
 CONF = Path(__file__).resolve().parents[1] / "conf" / "model"
 # The conf/model/gwcnet_cpu.yaml network, spelled out so the tests do not depend on Hydra.
 CPU_KW = dict(

@@ -7,8 +7,6 @@ from torch.autograd import gradcheck
 from icg_lightning.icg import make_cross_decoder, sample_descriptors
 from icg_lightning.icg.assignment import log_dual_softmax, log_sinkhorn
 
-torch.set_num_threads(2)
-
 
 def test_sampling_hits_cell_centres_and_interpolates():
     feats = torch.arange(8.0).view(1, 1, 2, 4)  # stride 4: image 8 x 16

@@ -8,8 +8,6 @@ import torch
 from icg_lightning.icg import ICGHeads, IntraDecoder, focal_loss, intra_loss
 from icg_lightning.icg.intra import check_resolution, keypoint_map
 
-torch.set_num_threads(2)
-
 
 def _focal(p_t: float, alpha_t: float) -> float:
     return -alpha_t * (1 - p_t) ** 2 * math.log(p_t)

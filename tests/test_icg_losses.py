@@ -7,8 +7,6 @@ import torch
 
 from icg_lightning.icg import cross_hard_loss, cross_soft_loss, match_precision_recall
 
-torch.set_num_threads(2)
-
 # m = 2 left keypoints, n = 1 right keypoint; last row / column are the dustbins.
 P = torch.tensor([[[0.8, 0.2], [0.1, 0.9], [0.1, 0.0]]])
 P_STUDENT = torch.tensor([[[0.5, 0.5], [0.25, 0.75], [0.25, 0.3]]])

@@ -5,8 +5,6 @@ import torch
 
 from icg_lightning.icg import batched_ground_truth, ground_truth_matches, target_to_indices
 
-torch.set_num_threads(2)
-
 H, W = 20, 40
 
 

@@ -9,8 +9,6 @@ from hydra.utils import instantiate
 
 from icg_lightning.icg import ICGHeads, batched_ground_truth
 
-torch.set_num_threads(2)
-
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
 

@@ -6,7 +6,7 @@ import csv
 
 import pytest
 
-from conftest import TINY_SYNTHETIC, compose_config
+from helpers import TINY_SYNTHETIC, compose_config
 from icg_lightning.train import train
 
 

@@ -6,6 +6,7 @@ import struct
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from icg_lightning.data.io import (
     DataFileError,
@@ -194,8 +195,18 @@ def test_pfm_payload_must_match_the_header_exactly(tmp_path):
         read_pfm(path)
 
 
-def test_pfm_wrong_byte_order_is_refused_as_a_disparity(tmp_path):
-    # little-endian data under a "+1.0" (big-endian) scale line: the user's 4e-40 .. 3e38 values
+@pytest.mark.parametrize("flush_denormals", [False, True])
+def test_pfm_wrong_byte_order_is_refused_as_a_disparity(tmp_path, flush_denormals):
+    # little-endian data under a "+1.0" (big-endian) scale line: the user's 4e-40 .. 3e38 values.
+    # The entry points flush denormals to zero; the check must see them all the same.
+    torch.set_flush_denormal(flush_denormals)
+    try:
+        _check_byte_order_refusals(tmp_path)
+    finally:
+        torch.set_flush_denormal(False)
+
+
+def _check_byte_order_refusals(tmp_path):
     path = tmp_path / "bo.pfm"
     values = [1.0, 2.5, 3.0, 5.75, 0.125, 6.0]
     path.write_bytes(_pfm_bytes(values, 6, 1, scale=b"1.0", endian="<"))

@@ -9,6 +9,7 @@ import torch
 
 from icg_lightning.data.io import StereoFileError, write_image
 from icg_lightning.data.kitti import GWCNET_VAL_FRAMES, KittiDataset, KittiMixDataset
+from icg_lightning.utils import data_option_config
 
 H, W = 6, 10
 FOLDERS = {
@@ -162,8 +163,9 @@ def test_data_configs_build_loaders(tmp_path, option):
     hydra_utils = pytest.importorskip("hydra.utils")
     from omegaconf import OmegaConf
 
-    conf = Path(__file__).parents[1] / "conf" / "data" / f"{option}.yaml"
-    cfg = OmegaConf.create({"paths": {"data_dir": str(tmp_path)}, "data": OmegaConf.load(conf)})
+    cfg = OmegaConf.create(
+        {"paths": {"data_dir": str(tmp_path)}, "data": data_option_config(option)}
+    )
     # the GwcNet crop needs 256x512 frames: shrink it to the tiny tree
     if option != "kitti_mix":
         cfg.data.root = str(make_kitti(tmp_path / option, 2015 if option == "kitti15" else 2012))

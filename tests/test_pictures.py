@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import TINY_SYNTHETIC, compose_config
-from helpers import make_motorcycle_batch
+from helpers import TINY_SYNTHETIC, compose_config, make_motorcycle_batch
 from icg_lightning.checkpoints import load_checkpoint
 from icg_lightning.data.io import read_image
 from icg_lightning.eval import evaluate

@@ -14,7 +14,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
-from conftest import compose_config
+from helpers import compose_config
 from icg_lightning.checkpoints import CheckpointError, build_network, load_checkpoint
 from icg_lightning.data.io import read_image, read_kitti_disparity, read_pfm, write_image, write_pfm
 from icg_lightning.metrics import disparity_metrics

@@ -7,7 +7,7 @@ import json
 
 import yaml
 
-from conftest import TINY_SYNTHETIC, compose_config
+from helpers import TINY_SYNTHETIC, compose_config
 from icg_lightning.train import train
 
 

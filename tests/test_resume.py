@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from conftest import TINY_SYNTHETIC
+from helpers import TINY_SYNTHETIC
 from icg_lightning.callbacks import LastCheckpoint, find_last_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from conftest import compose_config
+from helpers import compose_config
 from icg_lightning.speed import PeakMemory, markdown_block, run_speed, timing_stats
 
 TINY = [

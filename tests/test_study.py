@@ -10,8 +10,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf, open_dict
 
-from conftest import TINY_SYNTHETIC, compose_config
-from helpers import make_motorcycle_batch
+from helpers import CONF_DIR, TINY_SYNTHETIC, compose_config, make_motorcycle_batch
 from icg_lightning.study import (
     aggregate,
     markdown_summary,
@@ -24,7 +23,6 @@ from icg_lightning.study import (
     write_summary,
 )
 from icg_lightning.train import build
-from icg_lightning.utils import CONF_DIR
 
 STUDY = OmegaConf.load(CONF_DIR / "study.yaml")
 
@@ -326,7 +324,7 @@ def study_arm_losses(arm: str, tmp_path, data_dir, batch) -> dict[str, float]:
 
 @pytest.mark.parametrize("arm", list(STUDY.arms))
 def test_pinned_losses_of_every_study_arm(arm, tmp_path, data_dir, motorcycle_batch):
-    torch.set_num_threads(2)
+
     got = study_arm_losses(arm, tmp_path, data_dir, motorcycle_batch)
     assert got.keys() == PINNED_LOSSES[arm].keys()
     for name, value in PINNED_LOSSES[arm].items():

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import compose_config
+from helpers import compose_config
 from icg_lightning.data.io import read_image, read_pfm, write_image
 from icg_lightning.metrics import disparity_metrics
 from icg_lightning.predict import predict

@@ -7,12 +7,11 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from conftest import TINY_SYNTHETIC, compose_config
+from helpers import CONF_DIR, TINY_SYNTHETIC, compose_config
 from icg_lightning.export import export
 from icg_lightning.models import tiny_example, unary_features
 from icg_lightning.models.tiny_example import TinyStereo, group_correlation_volume
 from icg_lightning.train import build, train
-from icg_lightning.utils import CONF_DIR
 
 # The docstring's table, layer by layer: 3x3 conv cin->cout = 9*cin*cout (no bias), 3x3x3 conv
 # = 27*cin*cout, BatchNorm = 2*c.

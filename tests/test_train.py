@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import TINY_SYNTHETIC, compose_config
+from helpers import TINY_SYNTHETIC, compose_config
 from icg_lightning.checkpoints import build_network, load_checkpoint
 from icg_lightning.data.io import read_image, read_kitti_disparity, read_pfm, write_image
 from icg_lightning.eval import evaluate

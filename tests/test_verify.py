@@ -18,6 +18,7 @@ from icg_lightning.data.kitti import KittiDataset, KittiMixDataset
 from icg_lightning.data.middlebury import MiddleburyDataset
 from icg_lightning.data.synthetic import ensure_synthetic
 from icg_lightning.data.verify import VerificationError, check_file, should_verify
+from icg_lightning.utils import data_option_config
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "data"
 FRAMES = "FlyingThings3D/frames_finalpass"
@@ -65,8 +66,8 @@ def test_config_exposes_both_settings(root):
     dm = datamodule(root)
     assert dm.verify == "auto" and dm.on_error == "raise"
     for name in CONF.glob("*.yaml"):
-        cfg = OmegaConf.load(name)
-        assert cfg.verify == "auto" and cfg.on_error == "raise", name
+        cfg = data_option_config(name.stem)
+        assert cfg["verify"] == "auto" and cfg["on_error"] == "raise", name
     with pytest.raises(ValueError, match="data.verify must be true, false or auto"):
         StereoDataModule(root, verify="sometimes")
     with pytest.raises(ValueError, match="data.on_error must be raise or skip"):

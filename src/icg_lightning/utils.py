@@ -16,6 +16,8 @@ import hydra
 import lightning.pytorch as pl
 import numpy as np
 import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf, open_dict
@@ -36,6 +38,7 @@ __all__ = [
     "one_line",
     "instantiate_list",
     "benchmark_config",
+    "data_option_config",
     "data_option_name",
     "eval_trainer_kwargs",
     "evaluate_benchmark",
@@ -162,18 +165,36 @@ def instantiate_list(cfg: DictConfig | None) -> list[Any]:
     return [hydra.utils.instantiate(c) for c in cfg.values() if c is not None and "_target_" in c]
 
 
-def benchmark_config(cfg: DictConfig, name: str) -> DictConfig:
-    """The data config ``conf/data/<name>.yaml``, resolved against ``cfg`` (paths etc.).
+def data_option_config(name: str) -> dict[str, Any]:
+    """The data option ``conf/data/<name>.yaml`` as Hydra composes it, unresolved.
 
-    Used to evaluate several benchmarks in one run without recomposing the whole config.
+    Composed, not read with ``OmegaConf.load``: a data option may be a diff over another one
+    (``sceneflow_igev``: ``defaults: [sceneflow]`` plus its augmentor from ``data/transform``),
+    and only Hydra applies a defaults list. Its interpolations (``${paths.data_dir}``) are left
+    for the caller's config to resolve.
     """
     path = CONF_DIR / "data" / f"{name}.yaml"
     if not path.is_file():
         options = sorted(p.stem for p in (CONF_DIR / "data").glob("*.yaml"))
-        raise ValueError(f"unknown benchmark {name!r}: no {path}; options: {options}")
+        raise ValueError(f"unknown data option {name!r}: no {path}; options: {options}")
+    overrides = [f"data={name}", "teacher=none", "icg=none"]  # build nothing else worth a look
+    if GlobalHydra.instance().is_initialized():  # inside a Hydra app: its own config search path
+        composed = compose(config_name="train", overrides=overrides)
+    else:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            composed = compose(config_name="train", overrides=overrides)
+    return OmegaConf.to_container(composed.data, resolve=False)
+
+
+def benchmark_config(cfg: DictConfig, name: str) -> DictConfig:
+    """The data option ``name`` (:func:`data_option_config`), resolved against ``cfg`` (paths).
+
+    Used to evaluate several benchmarks in one run without recomposing the whole config.
+    """
+    data = data_option_config(name)
     merged = OmegaConf.create(OmegaConf.to_container(cfg, resolve=False))
     with open_dict(merged):
-        merged.data = OmegaConf.load(path)
+        merged.data = data
     # Resolve the data node in the context of the full config (${paths.data_dir} ...).
     return OmegaConf.create(OmegaConf.to_container(merged.data, resolve=True))
 

@@ -175,8 +175,27 @@ def _implausible_disparities(values: np.ndarray, limit: float, tolerance: float)
     """Mask of the finite values that no disparity map with disparities in [0, limit] holds."""
     finite = np.isfinite(values)
     outside = (values < -tolerance) | (values > limit + tolerance)
-    tiny = (values != 0) & (np.abs(values) < _MIN_NONZERO_DISPARITY)
+    # Tiny magnitudes are found on the bits, not with float compares: the entry points flush
+    # denormals to zero (utils.flush_denormals sets the CPU's denormals-are-zero flag), and a
+    # float compare would then see the denormals a wrong byte order makes as exact zeros.
+    order = values.dtype.byteorder if values.dtype.byteorder in "<>" else "="
+    bits = values.view(order + "u4").astype(np.uint32) & np.uint32(0x7FFFFFFF)
+    tiny = (bits != 0) & (bits < np.float32(_MIN_NONZERO_DISPARITY).view(np.uint32))
     return finite & (outside | tiny)
+
+
+def _float32_value(one: np.ndarray) -> float:
+    """The exact value of a one-element float32 array, computed from its bits, so that a denormal
+    prints as itself even while the CPU treats denormals as zero (see above)."""
+    order = one.dtype.byteorder if one.dtype.byteorder in "<>" else "="
+    bits = int(one.view(order + "u4").astype(np.uint32)[0])
+    sign = -1.0 if bits >> 31 else 1.0
+    exponent, mantissa = (bits >> 23) & 0xFF, bits & 0x7FFFFF
+    if exponent == 0xFF:
+        return float(one[0])  # inf / nan: no denormal involved
+    if exponent == 0:
+        return sign * mantissa * 2.0**-149
+    return sign * (1.0 + mantissa / 2.0**23) * 2.0 ** (exponent - 127)
 
 
 def _check_disparities(
@@ -205,7 +224,7 @@ def _check_disparities(
     raise StereoFileError.about(
         path,
         f"implausible disparities in PFM: {int(bad.sum())} of {finite} finite values (e.g. "
-        f"{float(values[bad][0]):.4g}) are outside [{low:g}, {high:g}] px or non-zero below "
+        f"{_float32_value(values[bad][:1]):.4g}) are outside [{low:g}, {high:g}] px or non-zero below "
         f"{_MIN_NONZERO_DISPARITY:g}",
         hint,
     )
