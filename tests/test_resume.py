@@ -19,7 +19,7 @@ from icg_lightning.callbacks import LastCheckpoint, find_last_checkpoint
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _command(run_dir: Path, data_dir: Path, *extra: str) -> list[str]:
+def _command(run_dir: Path, data_dir: Path, *extra: str, every: int = 4) -> list[str]:
     overrides = [
         *TINY_SYNTHETIC,
         "data.num_workers=2",  # worker processes: their random state must come back too
@@ -32,7 +32,7 @@ def _command(run_dir: Path, data_dir: Path, *extra: str) -> list[str]:
         "trainer.limit_val_batches=0",
         "test=false",
         "logger=csv",
-        "callbacks.last_checkpoint.every_n_train_steps=4",
+        f"callbacks.last_checkpoint.every_n_train_steps={every}",
         "module.stream_record_batches=100",
         "module.image_log_every_n_steps=0",
         f"paths.data_dir={data_dir}",
@@ -57,13 +57,16 @@ def _final_state(run_dir: Path) -> dict:
 
 
 @pytest.mark.slow
-def test_sigkill_mid_epoch_then_resume_matches_the_uninterrupted_run(tmp_path, data_dir):
+@pytest.mark.parametrize("every", [4, 3], ids=["mid-epoch", "epoch-boundary"])
+def test_sigkill_then_resume_matches_the_uninterrupted_run(tmp_path, data_dir, every):
+    """Killed after a checkpoint mid-epoch (every 4 steps, epochs of 3), or after one written at
+    the end of an epoch (every 3: the study's case, 100-step epochs and checkpoints)."""
     whole, killed = tmp_path / "whole", tmp_path / "killed"
-    _run(_command(whole, data_dir))
+    _run(_command(whole, data_dir, every=every))
 
     env = dict(os.environ, OMP_NUM_THREADS="1")
     victim = subprocess.Popen(
-        _command(killed, data_dir),
+        _command(killed, data_dir, every=every),
         cwd=REPO,
         env=env,
         stdout=subprocess.DEVNULL,
@@ -74,12 +77,15 @@ def test_sigkill_mid_epoch_then_resume_matches_the_uninterrupted_run(tmp_path, d
     while not last.is_file() and time.time() < deadline and victim.poll() is None:
         time.sleep(0.05)
     assert last.is_file(), "the run never wrote last.ckpt"
-    victim.send_signal(signal.SIGKILL)  # step 4: epoch 1, after its first batch
+    victim.send_signal(signal.SIGKILL)
     victim.wait()
     saved_step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
-    assert saved_step in (4, 8) and saved_step % 3 != 0  # mid-epoch
+    if every == 4:
+        assert saved_step in (4, 8)  # mid-epoch (epoch 1 after its first batch, or epoch 2)
+    else:
+        assert saved_step in (3, 6, 9)  # the last batch of an epoch
 
-    _run(_command(killed, data_dir, "ckpt_path=last"))
+    _run(_command(killed, data_dir, "ckpt_path=last", every=every))
 
     a, b = _final_state(whole), _final_state(killed)
     assert a["step"] == b["step"] == 12
