@@ -17,6 +17,9 @@ sizes: [[256, 512], [384, 1248]] # forward input sizes [H, W] (multiples of 32 f
 forward_batch: 1
 train_batch: 2 # the training-step comparison: train_batch x train_size
 train_size: [128, 256]
+# random: random images at train_size (the teacher finds K keypoints: its worst case);
+# synthetic: the first training batch of the embedded default (its 128x256 crops)
+train_inputs: random
 stages: [forward, train]
 device: cpu # cpu | cuda
 threads: null # torch.set_num_threads; null keeps the default

@@ -91,6 +91,28 @@ def test_json_record_has_every_field(speed_run):
     assert 0 < train["teacher_s"] < train["icg"]["max_s"]
     assert 0 < train["teacher_share"] < 1
     assert train["icg_parameters"] > 0 and train["max_keypoints"] == 16
+    # the cached arm: the teacher's outputs already in the batch, so no teacher part
+    _check_timing(train["icg_cached"])
+    ratio = train["icg_cached"]["median_s"] / train["none"]["median_s"]
+    assert train["cached_over_none"] == pytest.approx(ratio, rel=1e-9)
+    assert train["cache_transform_s"] > 0
+    # the breakdown: each arm's parts add up to its median step (with "other")
+    assert set(train["none"]["parts"]) == {
+        "network forward",
+        "disparity loss",
+        "backward",
+        "optimizer",
+        "other",
+    }
+    heads = {"intra decoder", "cross decoder", "GT matches", "ICG targets, losses, statistics"}
+    assert set(train["icg"]["parts"]) == set(train["none"]["parts"]) | heads | {"teacher"}
+    assert set(train["icg_cached"]["parts"]) == set(train["none"]["parts"]) | heads
+    for arm in ("none", "icg", "icg_cached"):
+        parts = train[arm]["parts"]
+        assert all(v >= 0 for v in parts.values())
+        if parts["other"] > 0:  # else the medians of the parts overshoot the median step
+            assert sum(parts.values()) == pytest.approx(train[arm]["median_s"], rel=1e-6)
+    assert train["teacher_s"] == train["icg"]["parts"]["teacher"]
 
 
 def test_markdown_block_is_appended_and_names_the_machine(speed_run):
@@ -105,6 +127,7 @@ def test_markdown_block_is_appended_and_names_the_machine(speed_run):
         f"| `gwcnet_cpu` | 1x32x64 | {record['models']['gwcnet_cpu']['train_step']['none']['median_s']:.3f}"
         in block
     )
+    assert "Step breakdown, `gwcnet_cpu` 1x32x64" in block and "| teacher | – |" in block
     assert block.strip() in stdout  # the command prints the same block
 
 

@@ -18,3 +18,9 @@ remove_borders: 4
 input_mode: gray
 # Teacher resolution: null = input size; a float = scale factor; an int = long side in px.
 resize: null
+# Teacher cache (icg_lightning/teacher_cache.py): null runs the teacher on every training batch;
+# a folder runs it once per training pair at the stored size and reuses its outputs, brought
+# through each sample's crop / resize / y shift (the teacher then sees the clean image).
+cache: null
+# K of the stored pairs: more than max_keypoints, since a crop holds part of the image's points
+cache_keypoints: 2048

@@ -179,7 +179,11 @@ class StereoLitModule(pl.LightningModule):
         total = losses["disp"]
         stats: dict[str, Any] = {}
         if self.icg is not None:
-            teacher_out = self.run_teacher(left, right) if self.icg.needs_teacher else None
+            teacher_out = None
+            if "teacher" in batch:  # teacher.cache: the loader brought it (teacher_cache.py)
+                teacher_out = batch["teacher"]
+            elif self.icg.needs_teacher:
+                teacher_out = self.run_teacher(left, right)
             icg_losses, stats = self.icg(out["unary_l"], out["unary_r"], teacher_out, batch)
             out["teacher"] = teacher_out
             for name, value in icg_losses.items():

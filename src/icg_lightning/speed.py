@@ -44,14 +44,17 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
+from icg_lightning.data.geometry import geometry_of
 from icg_lightning.module import StereoLitModule
 from icg_lightning.provenance import git_revision
+from icg_lightning.teacher_cache import entry_from_output, sample_teacher_output
 from icg_lightning.train import apply_fast_paths
-from icg_lightning.utils import CONF_DIR, entry_point, flush_denormals
+from icg_lightning.utils import CONF_DIR, data_option_config, entry_point, flush_denormals
 
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "PartTimes",
     "PeakMemory",
     "machine_info",
     "markdown_block",
@@ -205,74 +208,224 @@ def _forward(net: nn.Module, cfg: DictConfig, device: torch.device) -> dict[str,
     return results
 
 
-def _train_step(module: StereoLitModule, opt: torch.optim.Optimizer, batch: dict, ctx) -> None:
+class PartTimes:
+    """Seconds spent in named parts of each timed call, for the step's breakdown.
+
+    :meth:`wrap` replaces a callable attribute of an object by a timed one (an instance
+    attribute, removed again by :meth:`restore`); :meth:`add` records a part timed by the
+    caller. Calls are kept per arm: :meth:`end_call` closes one call of the arm set in
+    ``arm``, so arms that share a network can be timed in turn. With CUDA every boundary
+    synchronises, so the parts add up to the step (and the step is slower than unmeasured).
+    """
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.arm = ""
+        self.calls: dict[str, list[dict[str, float]]] = {}
+        self._current: dict[str, float] = {}
+        self._wrapped: list[tuple[object, str]] = []
+
+    def add(self, label: str, seconds: float) -> None:
+        self._current[label] = self._current.get(label, 0.0) + seconds
+
+    def wrap(self, owner: object, attr: str, label: str) -> None:
+        if attr in vars(owner):  # wrapped already (an object two arms share)
+            return
+        original = getattr(owner, attr)
+
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            _sync(self.device)
+            start = time.perf_counter()
+            out = original(*args, **kwargs)
+            _sync(self.device)
+            self.add(label, time.perf_counter() - start)
+            return out
+
+        object.__setattr__(owner, attr, timed)
+        self._wrapped.append((owner, attr))
+
+    def restore(self) -> None:
+        for owner, attr in reversed(self._wrapped):
+            owner.__dict__.pop(attr, None)
+        self._wrapped.clear()
+
+    def end_call(self) -> None:
+        self.calls.setdefault(self.arm, []).append(self._current)
+        self._current = {}
+
+    def medians(self, arm: str, last: int) -> dict[str, float]:
+        """Median seconds of each part over ``arm``'s ``last`` calls (0 where a call lacks it)."""
+        calls = self.calls[arm][-last:]
+        labels = dict.fromkeys(label for call in calls for label in call)
+        return {k: statistics.median(call.get(k, 0.0) for call in calls) for k in labels}
+
+
+def _train_step(
+    module: StereoLitModule,
+    opt: torch.optim.Optimizer,
+    batch: dict,
+    ctx,
+    parts: PartTimes | None = None,
+) -> None:
     """One step as Lightning runs it: the losses under the precision context, backward outside."""
     with ctx():
         losses, _, _ = module.compute_losses(batch)
     opt.zero_grad(set_to_none=True)
-    losses["total"].backward()
-    opt.step()
+    for label, run in (("backward", losses["total"].backward), ("optimizer", opt.step)):
+        _sync(module.device)
+        start = time.perf_counter()
+        run()
+        _sync(module.device)
+        if parts is not None:
+            parts.add(label, time.perf_counter() - start)
+    if parts is not None:
+        parts.end_call()
 
 
-def _time_train(
-    module: StereoLitModule, cfg: DictConfig, batch: dict, device: torch.device
-) -> dict[str, Any]:
-    opt = hydra.utils.instantiate(cfg.optim.optimizer)(params=module.parameters())
-    module.train()
+def _wrap_parts(parts: PartTimes, module: StereoLitModule) -> None:
+    """Time the parts of ``module``'s step (see :func:`_time_arms`)."""
+    parts.wrap(module.net, "features", "network forward")
+    parts.wrap(module.net, "decode", "network forward")
+    parts.wrap(module.net, "disparity_loss", "disparity loss")
+    if module.teacher is not None:
+        parts.wrap(module, "run_teacher", "teacher")
+    heads = module.icg
+    if heads is not None:
+        parts.wrap(heads, "forward", "ICG heads: all")
+        for attr, label in (("intra", "intra decoder"), ("cross", "cross decoder")):
+            if getattr(heads, attr) is not None:
+                parts.wrap(getattr(heads, attr), "forward", label)
+        parts.wrap(heads, "ground_truth", "GT matches")
+
+
+def _time_arms(
+    arms: dict[str, tuple[StereoLitModule, dict]], cfg: DictConfig, device: torch.device
+) -> dict[str, dict[str, Any]]:
+    """Time the training step of each arm ``name -> (module, batch)``, the arms in turn.
+
+    Round ``i`` runs one step of every arm, so a change of the machine's speed during the
+    measurement (other processes, clock) falls on all arms alike and the ratios hold. Each
+    result has the timing, ``parts`` (median seconds of each part of the step, with
+    ``other`` = the rest) and the peak memory of one more step of that arm alone.
+    """
+    optimizers: dict[int, torch.optim.Optimizer] = {}
+    for module, _ in arms.values():
+        module.train()
+        if id(module) not in optimizers:
+            optimizers[id(module)] = hydra.utils.instantiate(cfg.optim.optimizer)(
+                params=module.parameters()
+            )
+    parts = PartTimes(device)
+    for module, _ in arms.values():
+        _wrap_parts(parts, module)
 
     def ctx() -> AbstractContextManager:
         return _precision_context(cfg.precision, device)
 
-    with PeakMemory(device) as memory:
-        timing = _time(
-            lambda: _train_step(module, opt, batch, ctx), cfg.warmup, cfg.repeats, device
-        )
-    return {**timing, **memory.record(), "memory_method": memory.method}
+    times: dict[str, list[float]] = {name: [] for name in arms}
+    first: dict[str, float] = {}
+    try:
+        for i in range(cfg.warmup + max(cfg.repeats, 1)):
+            for name, (module, batch) in arms.items():
+                parts.arm = name
+                _sync(device)
+                start = time.perf_counter()
+                _train_step(module, optimizers[id(module)], batch, ctx, parts)
+                _sync(device)
+                elapsed = time.perf_counter() - start
+                first.setdefault(name, elapsed)
+                if i >= cfg.warmup:
+                    times[name].append(elapsed)
+    finally:
+        parts.restore()
+    results = {}
+    for name, (module, batch) in arms.items():
+        timing = timing_stats(times[name], first[name])
+        medians = parts.medians(name, timing["repeats"])
+        if "ICG heads: all" in medians:  # the rest of the heads: targets, losses, statistics
+            inner = ("intra decoder", "cross decoder", "GT matches")
+            rest = medians.pop("ICG heads: all") - sum(medians.get(k, 0.0) for k in inner)
+            medians["ICG targets, losses, statistics"] = max(rest, 0.0)
+        medians["other"] = max(timing["median_s"] - sum(medians.values()), 0.0)
+        with PeakMemory(device) as memory:
+            _train_step(module, optimizers[id(module)], batch, ctx)
+        results[name] = {
+            **timing,
+            **memory.record(),
+            "memory_method": memory.method,
+            "parts": medians,
+        }
+    return results
+
+
+def _train_batch(cfg: DictConfig, net: nn.Module, device: torch.device) -> dict:
+    """The step's batch: random images (``train_inputs: random``) or the first training batch
+    of the embedded synthetic set (``synthetic``: its 128x256 crops, ``train_batch`` of them)."""
+    if cfg.get("train_inputs", "random") == "random":
+        h, w = cfg.train_size
+        return _random_batch(cfg.train_batch, h, w, net.max_disp, device)
+    if cfg.train_inputs != "synthetic":
+        raise ValueError(f"train_inputs must be random or synthetic, got {cfg.train_inputs!r}")
+    data_cfg = OmegaConf.create(data_option_config("synthetic"))
+    data_cfg.root = str(Path(cfg.paths.data_dir) / "synthetic")
+    datamodule = hydra.utils.instantiate(
+        data_cfg, batch_size=cfg.train_batch, num_workers=0, seed=0
+    )
+    datamodule.prepare_data()
+    datamodule.setup("fit")
+    batch = next(iter(datamodule.train_dataloader()))
+    return {k: v.to(device) for k, v in batch.items() if isinstance(v, torch.Tensor)}
 
 
 def _train(net: nn.Module, cfg: DictConfig, device: torch.device) -> dict[str, Any]:
-    """Training step with ``icg=none`` (``none``) and with ``cfg.icg`` + ``cfg.teacher``
-    (``icg``), their ratio ``icg_over_none`` (of the medians), the teacher's median time inside
-    the ICG step ``teacher_s`` and its median share of the step ``teacher_share``."""
-    h, w = cfg.train_size
-    batch = _random_batch(cfg.train_batch, h, w, net.max_disp, device)
+    """Training step with ``icg=none`` (``none``), with ``cfg.icg`` + ``cfg.teacher`` (``icg``)
+    and with the teacher's outputs already in the batch, as ``teacher.cache`` brings them
+    (``icg_cached``), timed in turn (:func:`_time_arms`); the ratios of the medians
+    ``icg_over_none`` and ``cached_over_none``, the teacher's median time inside the ICG step
+    ``teacher_s`` and its share ``teacher_share``. ``cache_transform_s``: the time the loader's
+    workers spend per batch bringing the cached outputs to the samples
+    (:func:`~icg_lightning.teacher_cache.sample_teacher_output`), which is not in the cached
+    step."""
+    batch = _train_batch(cfg, net, device)
+    b, _, h, w = batch["left"].shape
     baseline = StereoLitModule(net).to(device)
-    result: dict[str, Any] = {"batch": f"{cfg.train_batch}x{h}x{w}"}
-    result["none"] = _time_train(baseline, cfg, batch, device)
-    log.info("train step icg=none: %.3f s", result["none"]["median_s"])
+    result: dict[str, Any] = {"batch": f"{b}x{h}x{w}"}
     if not (cfg.get("icg") and cfg.get("teacher")):
+        result.update(_time_arms({"none": (baseline, batch)}, cfg, device))
+        log.info("train step icg=none: %.3f s", result["none"]["median_s"])
         return result
     teacher = hydra.utils.instantiate(cfg.teacher)
     module = StereoLitModule(net, teacher=teacher, icg=hydra.utils.instantiate(cfg.icg))
     module.to(device)
     apply_fast_paths(module, cfg.fast)  # the heads' layout; the network is done already
-    # The teacher's time inside each step, from a timer around the module's own teacher call.
-    teacher_times: list[float] = []
-    run_teacher = module.run_teacher
-
-    def timed_teacher(left: torch.Tensor, right: torch.Tensor) -> dict:
-        _sync(device)
-        start = time.perf_counter()
-        out = run_teacher(left, right)
-        _sync(device)
-        teacher_times.append(time.perf_counter() - start)
-        return out
-
-    module.run_teacher = timed_teacher
-    result["icg"] = _time_train(module, cfg, batch, device)
-    kept = teacher_times[-result["icg"]["repeats"] :]  # the timed steps, warm-up dropped
-    shares = [t / s for t, s in zip(kept, result["icg"]["times_s"])]
+    with torch.no_grad():
+        teacher_out = module.run_teacher(batch["left"], batch["right"])
+    arms = {
+        "none": (baseline, batch),
+        "icg": (module, batch),
+        "icg_cached": (module, {**batch, "teacher": teacher_out}),
+    }
+    result.update(_time_arms(arms, cfg, device))
+    teacher_s = result["icg"]["parts"]["teacher"]
     result["icg_over_none"] = result["icg"]["median_s"] / result["none"]["median_s"]
-    result["teacher_s"] = statistics.median(kept)
-    result["teacher_share"] = statistics.median(shares)
+    result["cached_over_none"] = result["icg_cached"]["median_s"] / result["none"]["median_s"]
+    result["teacher_s"] = teacher_s
+    result["teacher_share"] = teacher_s / result["icg"]["median_s"]
     result["icg_parameters"] = sum(p.numel() for p in module.icg.parameters())
     result["max_keypoints"] = int(cfg.teacher.get("max_keypoints", 0))
+    entries = [entry_from_output(teacher_out, i) for i in range(b)]
+    start = time.perf_counter()
+    for entry in entries:
+        sample_teacher_output(entry, geometry_of(None), (h, w), result["max_keypoints"])
+    result["cache_transform_s"] = time.perf_counter() - start
     log.info(
-        "train step with ICG: %.3f s (x%.2f), teacher %.3f s (%.0f %%)",
+        "train step: none %.3f s, ICG %.3f s (x%.2f, teacher %.3f s), cached %.3f s (x%.2f)",
+        result["none"]["median_s"],
         result["icg"]["median_s"],
         result["icg_over_none"],
         result["teacher_s"],
-        100 * result["teacher_share"],
+        result["icg_cached"]["median_s"],
+        result["cached_over_none"],
     )
     return result
 
@@ -346,7 +499,11 @@ def run_speed(cfg: DictConfig, command: str | None = None) -> dict[str, Any]:
             "flush_denormals": bool(cfg.get("flush_denormals", True)),
             "teacher": _short(cfg.get("teacher")),
             "icg": _short(cfg.get("icg")),
-            "inputs": "random images and disparities (worst case for the teacher's keypoints)",
+            "inputs": (
+                "the first training batch of the embedded synthetic set"
+                if cfg.get("train_inputs", "random") == "synthetic"
+                else "random images and disparities (worst case for the teacher's keypoints)"
+            ),
         },
         "note": cfg.get("note"),
         "models": {},
@@ -380,6 +537,9 @@ def run_speed(cfg: DictConfig, command: str | None = None) -> dict[str, Any]:
     return record
 
 
+_ARM_NAMES = {"none": "`icg=none`", "icg": "ICG", "icg_cached": "ICG, teacher cached"}
+
+
 def _cell(timing: dict[str, Any]) -> str:
     return f"{timing['median_s']:.3f} [{timing['min_s']:.3f}-{timing['max_s']:.3f}]"
 
@@ -400,6 +560,7 @@ def markdown_block(record: dict[str, Any]) -> str:
         f"- {s['warmup']} warm-up + {s['repeats']} timed calls each; seconds as median "
         f"[min-max]; git {revision}",
         f"- command: `{record['command']}`",
+        f"- training-step inputs: {s.get('inputs', 'random images')}",
     ]
     if s["icg"] and s["teacher"]:
         weights = ", ".join(f"{k} {v:g}" for k, v in s["icg"].items() if k.startswith("lambda"))
@@ -425,8 +586,8 @@ def markdown_block(record: dict[str, Any]) -> str:
         lines += [
             "",
             "| model | train step | `icg=none` (s) | ICG (s) | ICG / none | teacher in ICG step (s) "
-            "| teacher share | peak +MB none / ICG |",
-            "|---|---|---|---|---|---|---|---|",
+            "| teacher share | ICG, teacher cached (s) | cached / none | peak +MB none / ICG |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, entry in models.items():
             t = entry.get("train_step")
@@ -436,13 +597,39 @@ def markdown_block(record: dict[str, Any]) -> str:
                 lines.append(
                     f"| `{name}` | {t['batch']} | {_cell(t['none'])} | {_cell(t['icg'])} | "
                     f"{t['icg_over_none']:.2f} | {t['teacher_s']:.3f} | "
-                    f"{100 * t['teacher_share']:.0f} % | "
+                    f"{100 * t['teacher_share']:.0f} % | {_cell(t['icg_cached'])} | "
+                    f"{t['cached_over_none']:.2f} | "
                     f"{t['none']['peak_delta_mb']:.0f} / {t['icg']['peak_delta_mb']:.0f} |"
                 )
             else:
                 lines.append(
-                    f"| `{name}` | {t['batch']} | {_cell(t['none'])} | – | – | – | – | "
+                    f"| `{name}` | {t['batch']} | {_cell(t['none'])} | – | – | – | – | – | – | "
                     f"{t['none']['peak_delta_mb']:.0f} / – |"
+                )
+        for name, entry in models.items():
+            t = entry.get("train_step")
+            if t is None:
+                continue
+            arms = [a for a in ("none", "icg", "icg_cached") if "parts" in t.get(a, {})]
+            if not arms:  # a record from before the breakdown
+                continue
+            labels = list(dict.fromkeys(k for a in arms for k in t[a]["parts"]))
+            lines += [
+                "",
+                f"Step breakdown, `{name}` {t['batch']} (median s per part):",
+                "",
+                "| part | " + " | ".join(_ARM_NAMES[a] for a in arms) + " |",
+                "|---|" + "---|" * len(arms),
+            ]
+            for label in labels:
+                cells = " | ".join(
+                    f"{t[a]['parts'][label]:.3f}" if label in t[a]["parts"] else "–" for a in arms
+                )
+                lines.append(f"| {label} | {cells} |")
+            if "cache_transform_s" in t:
+                lines.append(
+                    f"\nThe loader's workers bring the cached outputs to the batch's samples in "
+                    f"{t['cache_transform_s']:.3f} s (not in the cached step)."
                 )
     lines += ["", f"Peak memory (+MB): {record['memory_method']}.", ""]
     return "\n".join(lines)
@@ -451,9 +638,10 @@ def markdown_block(record: dict[str, Any]) -> str:
 _MD_HEADER = """# Speed records (`python -m icg_lightning.speed`, `make speed`)
 
 One block per run, newest last, each naming its machine. Every figure of a block is also in that
-run's `speed.json`. Inputs are random images (the teacher then finds its maximum number of
-keypoints: a worst case for the ICG step). "peak +MB" is the peak memory of the measured calls
-above what was resident before them (method under each block).
+run's `speed.json`. Forward inputs are random images; the training step's are random images (the
+teacher then finds its maximum number of keypoints: a worst case for the ICG step) or, with
+`train_inputs=synthetic`, a batch of the embedded default. "peak +MB" is the peak memory of the
+measured calls above what was resident before them (method under each block).
 
 """
 

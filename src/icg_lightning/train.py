@@ -27,6 +27,7 @@ from torch import nn
 from icg_lightning.callbacks import find_last_checkpoint
 from icg_lightning.checkpoints import load_checkpoint, network_state_dict
 from icg_lightning.provenance import write_run_info
+from icg_lightning.teacher_cache import fill_for_training, teacher_settings
 from icg_lightning.utils import (
     entry_point,
     eval_trainer_kwargs,
@@ -130,7 +131,7 @@ def build(cfg: DictConfig) -> tuple[pl.LightningDataModule, pl.LightningModule]:
     if module.icg is not None and module.teacher is not None:
         # so that `eval` can rebuild the heads and the teacher to draw what the heads learned
         module.icg_config = OmegaConf.to_container(cfg.icg, resolve=True)
-        module.teacher_config = OmegaConf.to_container(cfg.teacher, resolve=True)
+        module.teacher_config = teacher_settings(cfg.teacher)
     if cfg.get("init_from"):
         weights = network_state_dict(load_checkpoint(cfg.init_from))
         module.net.load_state_dict(weights, strict=True)
@@ -159,6 +160,11 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     )
 
     metrics: dict[str, Any] = {}
+    if cfg.get("train", True) and module.icg is not None and module.icg.needs_teacher:
+        # teacher.cache: fill what is missing, then the loader reads the teacher's outputs
+        cache = fill_for_training(cfg.teacher, datamodule)
+        if cache is not None:
+            datamodule.use_teacher_cache(cache, int(cfg.teacher.max_keypoints))
     if cfg.get("train", True):
         ckpt_path = cfg.get("ckpt_path")
         if ckpt_path == "last":

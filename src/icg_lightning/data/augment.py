@@ -24,7 +24,9 @@ before clamping, which favours crops touching the border.
 Geometry record: ``meta["right_shift_y"]`` (0-d float32 tensor, present after every
 augmentation) says where the right image's content moved: the left pixel ``(x, y)`` with
 disparity ``d`` is seen at ``(x - d, y + right_shift_y)`` in the returned right image. Ground-truth
-keypoint matching must add it. Scaling multiplies an existing shift by the y scale.
+keypoint matching must add it. Scaling multiplies an existing shift by the y scale. When the
+sample has a ``meta``, the resize and the crop are also composed onto ``meta["geometry"]``
+(:mod:`~icg_lightning.data.geometry`), the full map from stored pixels to sample pixels.
 
 Every random draw comes from torch's global RNG (kornia's too), so ``torch.manual_seed`` and the
 DataLoader's per-worker seeding make a run reproducible.
@@ -35,6 +37,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from kornia.augmentation import ColorJitter
+
+from .geometry import with_resize, with_shift
 
 __all__ = [
     "StereoColorJitter",
@@ -213,6 +217,8 @@ def resize_sample(sample: dict, size: tuple[int, int], sparse: bool = False) -> 
         disp = _bilinear(sample["disp"], size) * scale_x
         out["valid"] = out["valid"] & (disp > 0)
         out["disp"] = torch.where(out["valid"], disp, torch.zeros_like(disp))
+    if "meta" in sample:
+        out["meta"] = with_resize(sample["meta"], (height, width), size)
     return _with_shift(out, _current_shift(sample) * scale_y)
 
 
@@ -286,6 +292,8 @@ class RandomCropYJitter:
             if torch.is_tensor(value) and value.dim() == 3:
                 top = y0 + dy if key in ("right", "disp_right") else y0
                 out[key] = value[:, top : top + crop_h, x0 : x0 + crop_w].contiguous()
+        if "meta" in sample:
+            out["meta"] = with_shift(sample["meta"], -x0, -y0, right_dy=-(y0 + dy))
         return _with_shift(out, _current_shift(sample) - dy)
 
 

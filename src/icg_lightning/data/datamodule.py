@@ -316,6 +316,16 @@ class StereoDataModule(pl.LightningDataModule):
         self._deferred: dict[tuple[str, str], bool] = {}  # (split, name) -> built check_files=False
         self._skips: SkipCounter | None = None
         self._skips_reported = 0
+        self._teacher_cache: tuple[Any, int] | None = None
+
+    def use_teacher_cache(self, cache: Any, max_keypoints: int) -> None:
+        """Give every training sample the cached teacher output (``sample["teacher"]``).
+
+        Args:
+            cache: a filled :class:`~icg_lightning.teacher_cache.TeacherCache`.
+            max_keypoints: the training ``K`` (the teacher's ``max_keypoints``).
+        """
+        self._teacher_cache = (cache, int(max_keypoints))
 
     def prepare_data(self) -> None:
         if self.prepare is not None:
@@ -408,6 +418,10 @@ class StereoDataModule(pl.LightningDataModule):
             # sampler's position in the checkpoint (Lightning stores any loader's state_dict),
             # and RandomStateDataset its workers' random state (the crops).
             loader_class = StatefulDataLoader
+            if self._teacher_cache is not None:  # innermost: the index names the pair
+                from icg_lightning.teacher_cache import CachedTeacherDataset
+
+                dataset = CachedTeacherDataset(dataset, *self._teacher_cache)
             if self.on_error == "skip":
                 loader_class = _SkipReportingLoader
                 dataset = SkipBadSamples(dataset, self._skip_counter())

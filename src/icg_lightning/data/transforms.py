@@ -16,6 +16,8 @@ from collections.abc import Callable, Sequence
 import torch
 import torch.nn.functional as F
 
+from .geometry import with_shift
+
 __all__ = ["Compose", "RandomCrop", "CenterCrop", "PadTo", "crop_sample"]
 
 IMAGE_KEYS = ("left", "right")
@@ -35,7 +37,8 @@ def crop_sample(sample: dict, top: int, left: int, height: int, width: int) -> d
     """Crop every image plane of ``sample`` to ``[top:top+height, left:left+width]``.
 
     The offset is added to ``meta["crop"]`` (LongTensor ``[2]``: top, left in the untransformed
-    sample), so chained crops still point into the original frame.
+    sample), so chained crops still point into the original frame, and composed onto
+    ``meta["geometry"]`` (:mod:`~icg_lightning.data.geometry`).
     """
     out = dict(sample)
     for key in _planes(sample):
@@ -44,7 +47,7 @@ def crop_sample(sample: dict, top: int, left: int, height: int, width: int) -> d
         meta = dict(sample["meta"])
         offset = torch.tensor([top, left], dtype=torch.long)
         meta["crop"] = meta["crop"] + offset if "crop" in meta else offset
-        out["meta"] = meta
+        out["meta"] = with_shift(meta, -left, -top)
     return out
 
 
@@ -111,7 +114,7 @@ class PadTo:
     Top/right padding matches :func:`icg_lightning.padding.pad_to_multiple`. Images are padded by
     edge replication, every other plane with zeros (``disp`` 0, masks False: padded pixels have
     no ground truth). ``meta["pad"]`` is LongTensor ``[4]`` ``(left, right, top, bottom)``, as
-    :func:`icg_lightning.padding.unpad` takes it. Samples larger than the target are an error.
+    :func:`icg_lightning.padding.unpad` takes it; ``meta["geometry"]`` gets the top shift. Samples larger than the target are an error.
     """
 
     def __init__(self, height: int, width: int) -> None:
@@ -130,7 +133,8 @@ class PadTo:
             else:  # F.pad has no bool support for constant mode on every backend
                 out[key] = F.pad(value.to(torch.float32), pads, value=0.0).to(value.dtype)
         if "meta" in sample:
-            out["meta"] = dict(sample["meta"], pad=torch.tensor(pads, dtype=torch.long))
+            meta = with_shift(sample["meta"], 0, pads[2])  # the top rows push the content down
+            out["meta"] = dict(meta, pad=torch.tensor(pads, dtype=torch.long))
         return out
 
     def __repr__(self) -> str:

@@ -80,6 +80,10 @@ class Teacher(nn.Module):
             detector that takes RGB).
         resize: resolution of the teacher's input, see ``teacher_size``; keypoints are mapped
             back to input pixels.
+        cache: the teacher cache's folder (``teacher.cache``) or ``None``, and
+        cache_keypoints: the ``K`` of its stored pairs. The teacher itself ignores both: the
+            data path reads the cache (``icg_lightning.teacher_cache``); they are arguments so
+            that a teacher config, cache options included, still instantiates.
 
     Class attributes for subclasses:
         in_channels: channels the detector takes (1 forces ``input_mode="gray"``).
@@ -88,7 +92,12 @@ class Teacher(nn.Module):
     in_channels: int = 3
 
     def __init__(
-        self, max_keypoints: int = 512, input_mode: str = "rgb", resize: float | int | None = None
+        self,
+        max_keypoints: int = 512,
+        input_mode: str = "rgb",
+        resize: float | int | None = None,
+        cache: str | None = None,
+        cache_keypoints: int = 2048,
     ) -> None:
         super().__init__()
         if max_keypoints < 1:
@@ -104,6 +113,7 @@ class Teacher(nn.Module):
         self.max_keypoints = int(max_keypoints)
         self.input_mode = input_mode
         self.resize = resize
+        self.cache, self.cache_keypoints = cache, int(cache_keypoints)
 
     # ------------------------------------------------------------------ subclass hooks
     def detect(self, images: Tensor) -> list[LocalFeatures]:

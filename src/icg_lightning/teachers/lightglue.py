@@ -106,8 +106,10 @@ class AlikedLightGlue(LightGlueTeacher):
         resize: float | int | None = None,
         detector_weights: str | None = None,
         matcher_weights: str | None = None,
+        cache: str | None = None,
+        cache_keypoints: int = 2048,
     ) -> None:
-        super().__init__(max_keypoints, input_mode, resize)
+        super().__init__(max_keypoints, input_mode, resize, cache, cache_keypoints)
         self.detection_threshold = detection_threshold
         self.nms_radius = nms_radius
         self.detector = ALIKED(
@@ -177,8 +179,10 @@ class DiskLightGlue(LightGlueTeacher):
         resize: float | int | None = None,
         detector_weights: str | None = None,
         matcher_weights: str | None = None,
+        cache: str | None = None,
+        cache_keypoints: int = 2048,
     ) -> None:
-        super().__init__(max_keypoints, input_mode, resize)
+        super().__init__(max_keypoints, input_mode, resize, cache, cache_keypoints)
         self.detection_threshold = detection_threshold
         self.nms_radius = nms_radius
         self.detector = DISK()
@@ -236,8 +240,10 @@ class SuperPointLightGlue(LightGlueTeacher):
         remove_borders: int = 4,
         input_mode: str = "gray",
         resize: float | int | None = None,
+        cache: str | None = None,
+        cache_keypoints: int = 2048,
     ) -> None:
-        super().__init__(max_keypoints, input_mode, resize)
+        super().__init__(max_keypoints, input_mode, resize, cache, cache_keypoints)
         self.detector = SuperPoint(max_keypoints, detection_threshold, nms_radius, remove_borders)
         self.detector.load_weights(superpoint_weights)
         hint = (

@@ -215,8 +215,10 @@ class SuperPointSuperGlue(Teacher):
         input_mode: str = "gray",
         resize: float | int | None = None,
         load: bool = True,
+        cache: str | None = None,
+        cache_keypoints: int = 2048,
     ) -> None:
-        super().__init__(max_keypoints, input_mode, resize)
+        super().__init__(max_keypoints, input_mode, resize, cache, cache_keypoints)
         self.detector = SuperPoint(max_keypoints, detection_threshold, nms_radius, remove_borders)
         self.matcher = SuperGlue(sinkhorn_iterations=sinkhorn_iterations)
         if load:

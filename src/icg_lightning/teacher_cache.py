@@ -1,0 +1,430 @@
+"""The teacher cache (``teacher.cache=DIR``): the teacher runs once per training pair, on disk.
+
+    python -m icg_lightning.teacher_cache teacher.cache=DIR [data=...]   # fill it before training
+    python -m icg_lightning.train teacher.cache=DIR ...                  # fills what is missing, then trains
+
+Without a cache the frozen teacher runs on every training batch, on the augmented crop: on the
+2-core CPU machine it is three quarters of what ICG adds to a step. With a cache it runs once per
+training pair, on the stored images at their stored size, and each training sample takes the
+stored outputs through the geometric transform its images went through (crop, resize, the right
+view's vertical offset; ``meta["geometry"]``, :mod:`icg_lightning.data.geometry`), in the
+loader's workers:
+
+* keypoints are mapped to the sample's pixels; those whose pixel leaves the sample are dropped;
+  two that land on one pixel keep the stronger (as ``Teacher.select`` does); the strongest
+  ``max_keypoints`` are kept, sorted by score, padded to ``K`` as the teacher pads them;
+* the interest maps (before NMS) are resampled at the nearest stored pixel, then united with the
+  kept keypoints' pixels (as ``Teacher.pack`` does);
+* the assignment keeps the rows and columns of the kept keypoints; the mass a kept keypoint had
+  on a dropped partner moves to its dustbin entry. Each kept row and column therefore keeps its
+  total, and eq. 2 normalises every row and column itself (``cross_soft_loss``), so that move is
+  the whole renormalisation: scaling rows to 1 here would change the columns the loss reads.
+
+Differences from running the teacher on the crop, by construction: the teacher sees the CLEAN
+stored image (photometric augmentation, IGEV's colour jitter and eraser, is not applied to its
+view), with the context of the whole image (a keypoint near a crop border is detected and
+matched as in the full image), and the scores and the assignment are those of the full pair.
+``tests/test_teacher_cache.py`` measures the agreement on Motorcycle crops (README).
+
+Storage: one ``.pt`` file per pair under ``DIR/<settings>/``, where ``<settings>`` hashes the
+teacher's config (its class, thresholds, resolution, ``cache_keypoints``, the weight files' size
+and time) and the file name hashes both image paths with their size and modification time; a
+changed setting or file finds no entry and the teacher runs again. ``settings.json`` in each
+folder says what it holds. Keypoints, scores and the dustbins are stored as they are; the pairs'
+block of the assignment keeps the entries of at least :data:`MIN_PROBABILITY` (LightGlue's
+double softmax leaves most of a ``[m, n]`` block below 1e-6, which would otherwise cost
+``4 m n`` bytes per pair); the interest maps are bit-packed.
+
+``cache_keypoints`` (the ``K`` of the stored pairs, default 2048) is larger than the training
+``K``: a crop holds only part of the stored image's keypoints, and the training ``K`` strongest of
+those are what the heads see.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch import Tensor
+from torch.utils.data import Dataset
+from tqdm import tqdm
+
+from icg_lightning.data.geometry import apply_geometry, geometry_of, invert_geometry
+from icg_lightning.data.io import read_image
+from icg_lightning.utils import entry_point, flush_denormals
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "CACHE_OPTIONS",
+    "MIN_PROBABILITY",
+    "CachedTeacherDataset",
+    "TeacherCache",
+    "TeacherCacheMissError",
+    "build_teacher",
+    "cache_from_config",
+    "entry_from_output",
+    "fill_cache",
+    "sample_teacher_output",
+    "teacher_settings",
+]
+
+CACHE_FORMAT = 1
+#: Assignment entries below this are not stored (see the module docstring).
+MIN_PROBABILITY = 1e-6
+#: The keys of a teacher config that belong to the cache, not to the teacher's constructor.
+CACHE_OPTIONS = ("cache", "cache_keypoints")
+
+
+class TeacherCacheMissError(FileNotFoundError):
+    """A training pair has no entry in the teacher cache."""
+
+
+# ---------------------------------------------------------------------------------- config
+def teacher_settings(cfg: Mapping[str, Any] | DictConfig) -> dict[str, Any]:
+    """The teacher config as a plain dict, without the cache options."""
+    if isinstance(cfg, DictConfig):
+        cfg = OmegaConf.to_container(cfg, resolve=True)
+    return {k: v for k, v in dict(cfg).items() if k not in CACHE_OPTIONS}
+
+
+def build_teacher(cfg: Mapping[str, Any] | DictConfig | None, **overrides: Any):
+    """Instantiate a teacher config with ``overrides`` (``None``: ``None``), without its cache
+    options: the filling teacher is not itself cached."""
+    if cfg is None:
+        return None
+    settings = {**teacher_settings(cfg), **overrides}
+    return hydra.utils.instantiate(OmegaConf.create(settings))
+
+
+def cache_from_config(cfg: Mapping[str, Any] | DictConfig | None) -> TeacherCache | None:
+    """The :class:`TeacherCache` a teacher config asks for (``teacher.cache``), or ``None``."""
+    if cfg is None or not cfg.get("cache"):
+        return None
+    keypoints = int(cfg.get("cache_keypoints") or cfg.get("max_keypoints") or 512)
+    settings = {**teacher_settings(cfg), "max_keypoints": keypoints}
+    return TeacherCache(cfg["cache"], settings)
+
+
+def _file_identity(path: str | Path) -> dict[str, Any]:
+    path = Path(path).resolve()
+    stat = path.stat()
+    return {"path": str(path), "size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
+
+
+def _hash(value: Any, length: int) -> str:
+    text = json.dumps(value, sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()[:length]
+
+
+# ---------------------------------------------------------------------------------- storage
+class TeacherCache:
+    """The entries of one teacher setting under ``root``.
+
+    Args:
+        root: the cache folder (``teacher.cache``).
+        settings: the teacher config that fills it (with ``max_keypoints`` = the stored ``K``).
+            Strings naming existing files (weights) are keyed with their size and time too.
+    """
+
+    def __init__(self, root: str | Path, settings: Mapping[str, Any]) -> None:
+        self.root = Path(root)
+        keyed = {
+            k: _file_identity(v) if isinstance(v, str) and Path(v).is_file() else v
+            for k, v in settings.items()
+        }
+        self.settings = {"format": CACHE_FORMAT, **keyed}
+        self.folder = self.root / _hash(self.settings, 16)
+        self.max_keypoints = int(settings["max_keypoints"])
+
+    def key(self, files: Mapping[str, str | Path]) -> dict[str, Any]:
+        """The identity of a pair: both image files with their size and modification time."""
+        missing = [role for role in ("left", "right") if role not in files]
+        if missing:
+            raise ValueError(
+                "the teacher cache keys pairs by their image files, but this dataset names no "
+                f"{' or '.join(missing)} file (files() = {dict(files)}): train it without "
+                "teacher.cache"
+            )
+        return {role: _file_identity(files[role]) for role in ("left", "right")}
+
+    def path(self, files: Mapping[str, str | Path]) -> Path:
+        return self.folder / f"{_hash(self.key(files), 24)}.pt"
+
+    def load(self, files: Mapping[str, str | Path]) -> dict[str, Any] | None:
+        """The stored entry of a pair, or ``None`` when there is none for these files."""
+        path = self.path(files)
+        if not path.is_file():
+            return None
+        entry = torch.load(path, map_location="cpu", weights_only=True)
+        return entry if entry.get("key") == self.key(files) else None
+
+    def store(self, files: Mapping[str, str | Path], entry: dict[str, Any]) -> Path:
+        """Write an entry atomically (a concurrent reader sees the old file or the new one)."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        info = self.folder / "settings.json"
+        if not info.is_file():
+            info.write_text(json.dumps(self.settings, indent=1, sort_keys=True, default=str))
+        path = self.path(files)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        torch.save({**entry, "key": self.key(files)}, tmp)
+        os.replace(tmp, path)
+        return path
+
+
+def entry_from_output(out: Mapping[str, Tensor], index: int = 0) -> dict[str, Any]:
+    """The storable entry of pair ``index`` of a teacher output (``Teacher.forward``'s contract).
+
+    Keeps the real keypoints only; see the module docstring for the assignment's storage.
+    """
+    entry: dict[str, Any] = {"size": list(out["interest_l"].shape[-2:])}
+    counts = {}
+    for side in ("l", "r"):
+        n = int(out[f"kp_mask_{side}"][index].sum())
+        counts[side] = n
+        entry[f"keypoints_{side}"] = out[f"keypoints_{side}"][index, :n].float().cpu()
+        entry[f"scores_{side}"] = out[f"scores_{side}"][index, :n].float().cpu()
+        interest = out[f"interest_{side}"][index, 0].cpu().numpy() > 0.5
+        entry[f"interest_{side}"] = torch.from_numpy(np.packbits(interest.reshape(-1)))
+    m, n = counts["l"], counts["r"]
+    k = out["assignment"].shape[-1] - 1
+    p = out["assignment"][index].float().cpu()
+    pairs = p[:m, :n]
+    where = (pairs >= MIN_PROBABILITY).nonzero()
+    entry["pair_index"] = where.to(torch.int32)
+    entry["pair_value"] = pairs[where[:, 0], where[:, 1]]
+    entry["dustbin_l"] = p[:m, k].clone()  # P_{i, n+1}
+    entry["dustbin_r"] = p[k, :n].clone()  # P_{m+1, j}
+    return entry
+
+
+# ---------------------------------------------------------------------------------- transform
+def _keep_keypoints(
+    xy: Tensor, scores: Tensor, height: int, width: int, max_keypoints: int
+) -> Tensor:
+    """Indices of the kept keypoints: inside, one per pixel (the stronger), strongest first."""
+    col, row = xy[:, 0].round(), xy[:, 1].round()
+    inside = (col >= 0) & (col <= width - 1) & (row >= 0) & (row <= height - 1)
+    candidates = inside.nonzero()[:, 0]
+    order = candidates[scores[candidates].argsort(descending=True, stable=True)]
+    pixel = (row[order] * width + col[order]).long()
+    unique, inverse = torch.unique(pixel, return_inverse=True)
+    position = torch.arange(len(pixel))
+    first = torch.full_like(unique, len(pixel)).scatter_reduce(0, inverse, position, "amin")
+    return order[first.sort().values[:max_keypoints]]
+
+
+def _interest_map(
+    entry: Mapping[str, Any], side: str, record: Tensor, view: int, size: tuple[int, int]
+) -> Tensor:
+    """The stored interest map of one view resampled at the sample's pixels: ``[h, w]`` float."""
+    stored_h, stored_w = entry["size"]
+    bits = np.unpackbits(entry[f"interest_{side}"].numpy())[: stored_h * stored_w]
+    stored = torch.from_numpy(bits.reshape(stored_h, stored_w).astype(np.float32))
+    height, width = size
+    rows, cols = torch.meshgrid(
+        torch.arange(height, dtype=torch.float64),
+        torch.arange(width, dtype=torch.float64),
+        indexing="ij",
+    )
+    source = invert_geometry(record, view, torch.stack([cols.reshape(-1), rows.reshape(-1)], -1))
+    # nearest stored pixel centre; round half up, as nearest-exact does
+    src_col, src_row = (
+        torch.floor(source[:, 0] + 0.5).long(),
+        torch.floor(source[:, 1] + 0.5).long(),
+    )
+    inside = (src_col >= 0) & (src_col < stored_w) & (src_row >= 0) & (src_row < stored_h)
+    flat = (src_row.clamp(0, stored_h - 1) * stored_w + src_col.clamp(0, stored_w - 1)).long()
+    values = stored.reshape(-1)[flat] * inside
+    return values.reshape(height, width)
+
+
+def sample_teacher_output(
+    entry: Mapping[str, Any], geometry: Tensor, size: Sequence[int], max_keypoints: int
+) -> dict[str, Tensor]:
+    """A stored entry brought to one sample: the teacher contract of one pair, unbatched.
+
+    Args:
+        entry: from :meth:`TeacherCache.load` (:func:`entry_from_output`).
+        geometry: the sample's ``meta["geometry"]`` ``[2, 4]`` (:func:`geometry_of`).
+        size: the sample's ``(h, w)``.
+        max_keypoints: the training ``K``.
+
+    Returns:
+        ``keypoints_l/r`` ``[K,2]``, ``kp_mask_l/r`` ``[K]`` bool, ``scores_l/r`` ``[K]``,
+        ``interest_l/r`` ``[1,h,w]``, ``assignment`` ``[K+1,K+1]`` (module docstring), which
+        the loader collates into what ``Teacher.forward`` returns for a batch.
+    """
+    height, width = int(size[0]), int(size[1])
+    k = int(max_keypoints)
+    out: dict[str, Tensor] = {}
+    position: dict[str, Tensor] = {}
+    for view, side in enumerate(("l", "r")):
+        stored = entry[f"keypoints_{side}"]
+        xy = apply_geometry(geometry, view, stored.double()).float()
+        keep = _keep_keypoints(xy, entry[f"scores_{side}"], height, width, k)
+        n = len(keep)
+        kpts, mask, scores = torch.zeros(k, 2), torch.zeros(k, dtype=torch.bool), torch.zeros(k)
+        kpts[:n, 0] = xy[keep, 0].clamp(0, width - 1)
+        kpts[:n, 1] = xy[keep, 1].clamp(0, height - 1)
+        mask[:n] = True
+        scores[:n] = entry[f"scores_{side}"][keep]
+        interest = _interest_map(entry, side, geometry, view, (height, width))
+        col, row = kpts[:n, 0].round().long(), kpts[:n, 1].round().long()
+        interest[row, col] = 1.0
+        out[f"keypoints_{side}"], out[f"kp_mask_{side}"] = kpts, mask
+        out[f"scores_{side}"], out[f"interest_{side}"] = scores, interest[None]
+        # stored index -> new row/column; a dropped keypoint goes to the dustbin (index K)
+        position[side] = torch.full((len(stored),), k, dtype=torch.long)
+        position[side][keep] = torch.arange(n)
+    rows = position["l"][entry["pair_index"][:, 0].long()]
+    cols = position["r"][entry["pair_index"][:, 1].long()]
+    rows = torch.cat([rows, position["l"], torch.full_like(position["r"], k)])
+    cols = torch.cat([cols, torch.full_like(position["l"], k), position["r"]])
+    values = torch.cat([entry["pair_value"], entry["dustbin_l"], entry["dustbin_r"]])
+    real = (rows < k) | (cols < k)  # both dropped: the dustbin corner, no probability
+    assignment = torch.zeros((k + 1) * (k + 1))
+    assignment.index_add_(0, rows[real] * (k + 1) + cols[real], values[real])
+    out["assignment"] = assignment.view(k + 1, k + 1)
+    return out
+
+
+# ---------------------------------------------------------------------------------- data path
+class CachedTeacherDataset(Dataset):
+    """A training set whose samples carry the cached teacher output as ``sample["teacher"]``.
+
+    Wraps the dataset itself (before ``SkipBadSamples`` and ``RandomStateDataset``), so the
+    index names the pair. The LightningModule uses ``batch["teacher"]`` instead of running the
+    teacher.
+    """
+
+    def __init__(self, dataset: Dataset, cache: TeacherCache, max_keypoints: int) -> None:
+        self.dataset, self.cache, self.max_keypoints = dataset, cache, int(max_keypoints)
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getattr__(self, name: str) -> Any:  # files(), file_formats, ... of the dataset
+        if name == "dataset":
+            raise AttributeError(name)
+        return getattr(self.dataset, name)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        sample = self.dataset[index]
+        files = self.dataset.files(index)
+        entry = self.cache.load(files)
+        if entry is None:
+            raise TeacherCacheMissError(
+                f"no teacher-cache entry for {files.get('left')} in {self.cache.folder}: fill it "
+                "with `python -m icg_lightning.teacher_cache` (same data and teacher options)"
+            )
+        geometry = geometry_of(sample.get("meta"))
+        sample["teacher"] = sample_teacher_output(
+            entry, geometry, sample["left"].shape[-2:], self.max_keypoints
+        )
+        return sample
+
+
+def _read_pair(files: Mapping[str, Path]) -> tuple[Tensor, Tensor]:
+    def planes(path):
+        return torch.from_numpy(read_image(path)).permute(2, 0, 1)[None].contiguous()
+
+    return planes(files["left"]), planes(files["right"])
+
+
+def fill_cache(
+    cache: TeacherCache,
+    dataset: Dataset,
+    teacher: torch.nn.Module,
+    device: str | torch.device = "cpu",
+    progress: bool | None = None,
+) -> dict[str, int]:
+    """Run ``teacher`` on every pair of ``dataset`` that has no entry yet, at its stored size.
+
+    Args:
+        cache: where to store.
+        dataset: anything with ``__len__`` and ``files(index)`` naming ``left`` / ``right``.
+        teacher: the filling teacher (``max_keypoints`` = the cache's ``K``).
+        device: where the teacher runs.
+        progress: tqdm bar; ``None``: only when stderr is a terminal.
+
+    Returns:
+        ``{"pairs": N, "filled": F, "found": N - F}``.
+    """
+    if int(getattr(teacher, "max_keypoints", cache.max_keypoints)) != cache.max_keypoints:
+        raise ValueError(
+            f"the teacher keeps {teacher.max_keypoints} keypoints but the cache stores "
+            f"{cache.max_keypoints}: build it with max_keypoints=cache_keypoints"
+        )
+    pairs = {}
+    for index in range(len(dataset)):
+        files = dataset.files(index)
+        pairs.setdefault(str(cache.path(files)), files)
+    teacher = teacher.to(device)
+    filled = 0
+    show = progress if progress is not None else os.isatty(2)
+    for files in tqdm(pairs.values(), desc="teacher cache", unit="pair", disable=not show):
+        if cache.load(files) is not None:
+            continue
+        left, right = _read_pair(files)
+        with torch.no_grad():
+            out = teacher(left.to(device), right.to(device))
+        cache.store(files, entry_from_output(out))
+        filled += 1
+    log.info(
+        "teacher cache %s: %d pairs, %d filled, %d found",
+        cache.folder,
+        len(pairs),
+        filled,
+        len(pairs) - filled,
+    )
+    return {"pairs": len(pairs), "filled": filled, "found": len(pairs) - filled}
+
+
+# ---------------------------------------------------------------------------------- entry points
+def _device(name: str | None) -> torch.device:
+    if name in (None, "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def fill_for_training(
+    teacher_cfg: DictConfig, datamodule: Any, device: str | None = "auto"
+) -> TeacherCache | None:
+    """Fill the cache ``teacher_cfg.cache`` for ``datamodule``'s training set; ``None`` if off.
+
+    Builds the filling teacher with ``max_keypoints = cache_keypoints``, sets the datamodule up
+    for ``fit`` and runs :func:`fill_cache` on its training set.
+    """
+    cache = cache_from_config(teacher_cfg)
+    if cache is None:
+        return None
+    datamodule.prepare_data()
+    datamodule.setup("fit")
+    train_set = datamodule.datasets["train"]["train"]
+    teacher = build_teacher(teacher_cfg, max_keypoints=cache.max_keypoints)
+    fill_cache(cache, train_set, teacher, _device(device))
+    return cache
+
+
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="teacher_cache")
+@entry_point
+def main(cfg: DictConfig) -> None:
+    flush_denormals()
+    if not cfg.get("teacher") or not cfg.teacher.get("cache"):
+        raise ValueError("say where the cache goes: teacher.cache=DIR (and a teacher)")
+    datamodule = hydra.utils.instantiate(cfg.data)
+    fill_for_training(cfg.teacher, datamodule, cfg.get("device"))
+
+
+if __name__ == "__main__":
+    main()
