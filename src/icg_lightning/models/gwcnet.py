@@ -29,6 +29,7 @@ from .blocks import (
     gwcnet_init_,
     make_res_layer,
     upsample_volume,
+    weighted_smooth_l1,
 )
 
 __all__ = ["GwcFeatureExtraction", "GwcNet", "strip_module_prefix"]
@@ -244,12 +245,8 @@ class GwcNet(nn.Module):
         return self.decode(feats_l, feats_r, left, right)
 
     def disparity_loss(self, out: Mapping, disp_gt: Tensor, valid: Tensor) -> Tensor:
-        """GwcNet's loss: weighted smooth-L1 over the predictions on ``valid & 0 < gt < max_disp``.
-
-        Each prediction's smooth-L1 (beta 1) is a mean over the masked pixels of the whole batch,
-        as in the official ``model_loss``. With fewer predictions than weights (eval mode) the last
-        weights are used, so a single prediction gets weight 1.0. A batch without a single masked
-        pixel gives a zero loss that is still connected to the graph (instead of NaN).
+        """GwcNet's loss: weighted smooth-L1 over the predictions on ``valid & 0 < gt < max_disp``
+        (:func:`~icg_lightning.models.blocks.weighted_smooth_l1`, the official ``model_loss``).
 
         Args:
             out: the dict from :meth:`forward` / :meth:`decode`.
@@ -259,21 +256,9 @@ class GwcNet(nn.Module):
         Returns:
             Scalar loss.
         """
-        preds = list(out["disp_preds"])
-        if not 1 <= len(preds) <= len(self.loss_weights):
-            raise ValueError(f"expected 1 to 4 predictions in out['disp_preds'], got {len(preds)}")
-        if disp_gt.shape != preds[-1].shape or valid.shape != disp_gt.shape:
-            raise ValueError(
-                f"disp_gt {tuple(disp_gt.shape)} and valid {tuple(valid.shape)} must match the "
-                f"prediction shape {tuple(preds[-1].shape)}"
-            )
-        mask = valid.bool() & (disp_gt > 0) & (disp_gt < self.max_disp)
-        weights = self.loss_weights[len(self.loss_weights) - len(preds) :]
-        if not mask.any():
-            return sum(p.sum() for p in preds) * 0.0
-        target = disp_gt[mask]
-        losses = [w * F.smooth_l1_loss(p[mask], target) for w, p in zip(weights, preds)]
-        return torch.stack(losses).sum()
+        return weighted_smooth_l1(
+            out["disp_preds"], disp_gt, valid, self.max_disp, self.loss_weights
+        )
 
 
 def _check_images(left: Tensor, right: Tensor) -> None:

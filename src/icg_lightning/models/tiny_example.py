@@ -55,6 +55,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .blocks import weighted_smooth_l1
+
 __all__ = ["TinyStereo", "group_correlation_volume"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -262,11 +264,8 @@ class TinyStereo(nn.Module):
         return self.decode(feats_l, feats_r, left, right)
 
     def disparity_loss(self, out: Mapping, disp_gt: Tensor, valid: Tensor) -> Tensor:
-        """Weighted smooth-L1 (beta 1) of each prediction on ``valid & 0 < gt < max_disp``.
-
-        Each term is a mean over the masked pixels of the whole batch. With one prediction (eval
-        mode) its weight is the final one, 1.0. A batch without a masked pixel gives a zero that
-        stays connected to the graph (no NaN, and the optimizer step is a no-op).
+        """GwcNet's weighted smooth-L1 (:func:`~icg_lightning.models.blocks.weighted_smooth_l1`)
+        on ``valid & 0 < gt < max_disp``: with one prediction (eval mode) its weight is 1.0.
 
         Args:
             out: the dict from :meth:`decode`.
@@ -276,17 +275,6 @@ class TinyStereo(nn.Module):
         Returns:
             Scalar loss.
         """
-        preds = list(out["disp_preds"])
-        if not 1 <= len(preds) <= len(self.loss_weights):
-            raise ValueError(f"expected 1 or 2 predictions in out['disp_preds'], got {len(preds)}")
-        if disp_gt.shape != preds[-1].shape or valid.shape != disp_gt.shape:
-            raise ValueError(
-                f"disp_gt {tuple(disp_gt.shape)} and valid {tuple(valid.shape)} must match the "
-                f"prediction shape {tuple(preds[-1].shape)}"
-            )
-        mask = valid.bool() & (disp_gt > 0) & (disp_gt < self.max_disp)
-        if not mask.any():
-            return sum(p.sum() for p in preds) * 0.0
-        weights = self.loss_weights[len(self.loss_weights) - len(preds) :]
-        target = disp_gt[mask]
-        return sum(w * F.smooth_l1_loss(p[mask], target) for w, p in zip(weights, preds))
+        return weighted_smooth_l1(
+            out["disp_preds"], disp_gt, valid, self.max_disp, self.loss_weights
+        )
