@@ -38,7 +38,7 @@ optimized_metric: val/epe
 # (the assignment and the ICG losses stay float32 under it).
 fast:
   channels_last: false # 2-D convolutions of the network and the ICG heads in NHWC layout
-  compile: false # torch.compile the network's features() and decode() (state dict keys unchanged)
+  compile: false # torch.compile the network's features() and decode() (state dict keys unchanged); model.compile=true does the same
 
 module:
   _target_: icg_lightning.module.StereoLitModule

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import shutil
 
+import hydra
 import pytest
 import torch
 from hydra.utils import instantiate
@@ -148,7 +149,15 @@ def test_train_build_applies_the_fast_node(tmp_path, data_dir):
     plain_state, fast_state = plain.state_dict(), fast.state_dict()
     assert list(plain_state) == list(fast_state)  # same keys, same initial values
     assert all(torch.equal(plain_state[k], fast_state[k]) for k in plain_state)
-    assert "compile" not in fast.model_config  # the model config stays the network's
+    assert fast.model_config["compile"] is False  # fast.compile leaves the model config alone
+    # the spelling, model.compile=true, compiles the same methods
+    _, spelled = build(
+        compose_config("train", [*overrides, "model.compile=true"], tmp_path, data_dir)
+    )
+    assert spelled.net.compiled_methods and spelled.net.compile_requested
+    # the network a checkpoint's config rebuilds for eval / export is the plain one
+    rebuilt = hydra.utils.instantiate(spelled.model_config)
+    assert rebuilt.compile_requested and not getattr(rebuilt, "compiled_methods", False)
 
 
 def _loss_pair(module, batch):

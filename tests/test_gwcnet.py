@@ -63,7 +63,11 @@ def test_configs_instantiate(name, expected):
         args = {
             k: tuple(v) if isinstance(v, list) else v for k, v in OmegaConf.to_object(cfg).items()
         }
-        assert args == {"_target_": "icg_lightning.models.gwcnet.GwcNet", **CPU_KW}
+        assert args == {
+            "_target_": "icg_lightning.models.gwcnet.GwcNet",
+            "compile": False,
+            **CPU_KW,
+        }
 
 
 def test_state_dict_uses_official_names():

@@ -13,3 +13,5 @@ layer_channels: [16, 32, 48, 48]
 layer_blocks: [1, 3, 1, 1]
 lastconv_channels: 32
 volume_channels: 16
+# torch.compile features()/decode() when training (the same as fast.compile; eval and export stay plain)
+compile: false

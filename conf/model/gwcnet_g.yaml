@@ -12,3 +12,5 @@ layer_channels: [32, 64, 128, 128]
 layer_blocks: [3, 16, 3, 3]
 lastconv_channels: 128
 volume_channels: 32
+# torch.compile features()/decode() when training (the same as fast.compile; eval and export stay plain)
+compile: false

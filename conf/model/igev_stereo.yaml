@@ -12,3 +12,5 @@ n_gru_layers: 3
 hidden_dims: [128, 128, 128]
 backbone_weights: null
 freeze_bn: true
+# torch.compile features()/decode() when training (the same as fast.compile; eval and export stay plain)
+compile: false

@@ -16,3 +16,5 @@ num_blocks: 2
 num_groups: 16
 # width of the 3-D aggregation and of its two cost heads
 volume_channels: 16
+# torch.compile features()/decode() when training (the same as fast.compile; eval and export stay plain)
+compile: false

@@ -84,8 +84,9 @@ def apply_fast_paths(module: pl.LightningModule, fast: Mapping[str, Any] | None)
     """Apply the ``fast`` config node to a :class:`~icg_lightning.module.StereoLitModule`.
 
     ``fast.channels_last``: :func:`channels_last_` on the network and the ICG heads;
-    ``fast.compile``: :func:`compile_network` on the network (not the heads, whose keypoint
-    counts change every batch). Mixed precision is Lightning's own ``trainer.precision``. Both
+    ``fast.compile`` or ``model.compile`` (the network's ``compile_requested``):
+    :func:`compile_network` on the network (not the heads, whose keypoint counts change every
+    batch). Mixed precision is Lightning's own ``trainer.precision``. Both
     off (the default) leaves the module untouched; ``tests/test_fast_paths.py`` compares each
     path with the plain one.
     """
@@ -94,7 +95,7 @@ def apply_fast_paths(module: pl.LightningModule, fast: Mapping[str, Any] | None)
         channels_last_(module.net)
         if module.icg is not None:
             channels_last_(module.icg)
-    if fast.get("compile"):
+    if fast.get("compile") or getattr(module.net, "compile_requested", False):
         compile_network(module.net)
 
 

@@ -122,6 +122,10 @@ class GwcNet(nn.Module):
             depths, see :class:`GwcFeatureExtraction`. ``feature_channels`` is
             ``sum(layer_channels[1:])``.
         volume_channels: width of the 3D aggregation (dres0/dres1, hourglasses, classifiers).
+        compile: ``torch.compile`` this network's ``features`` and ``decode`` for training
+            (``model.compile=true``; ``train.apply_fast_paths`` does it, as for
+            ``fast.compile``). Only recorded here (``compile_requested``): the constructed network
+            is the plain one, and evaluation and export build it plain.
 
     Attributes:
         max_disp, feature_channels, feature_stride (4), loss_weights (one per training output).
@@ -144,8 +148,10 @@ class GwcNet(nn.Module):
         layer_blocks: Sequence[int] = (3, 16, 3, 3),
         lastconv_channels: int = 128,
         volume_channels: int = 32,
+        compile: bool = False,
     ) -> None:
         super().__init__()
+        self.compile_requested = bool(compile)
         if max_disp <= 0 or max_disp % 16:
             raise ValueError(f"max_disp must be a positive multiple of 16, got {max_disp}")
         self.max_disp = int(max_disp)

@@ -136,6 +136,10 @@ class TinyStereo(nn.Module):
         num_blocks: residual blocks at stride 4.
         num_groups: ``G``, correlation groups of the cost volume.
         volume_channels: width of the 3-D aggregation.
+        compile: ``torch.compile`` this network's ``features`` and ``decode`` for training
+            (``model.compile=true``; ``train.apply_fast_paths`` does it, as for
+            ``fast.compile``). Only recorded here (``compile_requested``): the constructed network
+            is the plain one, and evaluation and export build it plain.
 
     Attributes:
         max_disp, feature_channels, feature_stride (4): the contract's attributes.
@@ -156,8 +160,10 @@ class TinyStereo(nn.Module):
         num_blocks: int = 2,
         num_groups: int = 16,
         volume_channels: int = 16,
+        compile: bool = False,
     ) -> None:
         super().__init__()
+        self.compile_requested = bool(compile)
         if max_disp <= 0 or max_disp % 4:
             raise ValueError(f"max_disp must be a positive multiple of 4, got {max_disp}")
         if feature_channels % num_groups:

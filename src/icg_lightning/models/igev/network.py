@@ -139,6 +139,10 @@ class IGEVStereo(nn.Module):
             indexing requires.
         backbone_weights: local timm ``mobilenetv2_100`` checkpoint, or ``None`` for random init.
         freeze_bn: keep ``BatchNorm2d`` layers in eval mode in training (official recipe).
+        compile: ``torch.compile`` this network's ``features`` and ``decode`` for training
+            (``model.compile=true``; ``train.apply_fast_paths`` does it, as for
+            ``fast.compile``). Only recorded here (``compile_requested``): the constructed network
+            is the plain one, and evaluation and export build it plain.
 
     ``forward(left, right)`` with ``[B,3,H,W]`` in ``[0,1]`` returns ``{"disp": [B,1,H,W]}`` in eval
     and additionally ``"disp_preds"`` (upsampled initial disparity, then one per iteration) in
@@ -160,8 +164,10 @@ class IGEVStereo(nn.Module):
         hidden_dims: Sequence[int] = (128, 128, 128),
         backbone_weights: str | Path | None = None,
         freeze_bn: bool = True,
+        compile: bool = False,
     ) -> None:
         super().__init__()
+        self.compile_requested = bool(compile)
         hidden_dims = tuple(int(d) for d in hidden_dims)
         if max_disp % 32 != 0 or max_disp <= 0:
             raise ValueError(f"max_disp must be a positive multiple of 32, got {max_disp}")
