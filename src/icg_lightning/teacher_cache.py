@@ -158,6 +158,8 @@ class TeacherCache:
         return {role: _file_identity(files[role]) for role in ("left", "right")}
 
     def path(self, files: Mapping[str, str | Path]) -> Path:
+        """Where the pair's entry lives: its name hashes :meth:`key`, so a changed file (size or
+        time) or setting (the folder) points elsewhere and finds nothing."""
         return self.folder / f"{_hash(self.key(files), 24)}.pt"
 
     def load(self, files: Mapping[str, str | Path]) -> dict[str, Any] | None:
@@ -165,18 +167,20 @@ class TeacherCache:
         path = self.path(files)
         if not path.is_file():
             return None
-        entry = torch.load(path, map_location="cpu", weights_only=True)
-        return entry if entry.get("key") == self.key(files) else None
+        return torch.load(path, map_location="cpu", weights_only=True)
 
     def store(self, files: Mapping[str, str | Path], entry: dict[str, Any]) -> Path:
-        """Write an entry atomically (a concurrent reader sees the old file or the new one)."""
+        """Write an entry atomically (a concurrent reader sees the old file or the new one).
+
+        The entry keeps its :meth:`key` too, so a file says which pair it belongs to."""
         self.folder.mkdir(parents=True, exist_ok=True)
         info = self.folder / "settings.json"
         if not info.is_file():
             info.write_text(json.dumps(self.settings, indent=1, sort_keys=True, default=str))
-        path = self.path(files)
+        key = self.key(files)
+        path = self.folder / f"{_hash(key, 24)}.pt"
         tmp = path.with_suffix(f".tmp{os.getpid()}")
-        torch.save({**entry, "key": self.key(files)}, tmp)
+        torch.save({**entry, "key": key}, tmp)
         os.replace(tmp, path)
         return path
 
@@ -365,15 +369,15 @@ def fill_cache(
             f"the teacher keeps {teacher.max_keypoints} keypoints but the cache stores "
             f"{cache.max_keypoints}: build it with max_keypoints=cache_keypoints"
         )
-    pairs = {}
+    pairs: dict[Path, Mapping[str, Path]] = {}
     for index in range(len(dataset)):
         files = dataset.files(index)
-        pairs.setdefault(str(cache.path(files)), files)
+        pairs.setdefault(cache.path(files), files)
     teacher = teacher.to(device)
     filled = 0
     show = progress if progress is not None else os.isatty(2)
-    for files in tqdm(pairs.values(), desc="teacher cache", unit="pair", disable=not show):
-        if cache.load(files) is not None:
+    for path, files in tqdm(pairs.items(), desc="teacher cache", unit="pair", disable=not show):
+        if path.is_file():  # found: its name is the hash of these files' identity
             continue
         left, right = _read_pair(files)
         with torch.no_grad():
