@@ -31,5 +31,6 @@ fast: # as in conf/train.yaml (icg_lightning.train.apply_fast_paths)
   channels_last: false
   compile: false
 flush_denormals: true # false shows what denormal floats cost on the CPU (see utils.flush_denormals)
+keep_freed_memory: true # false shows what glibc's returning freed memory costs (utils.keep_freed_memory)
 results_md: ${paths.root_dir}/experiments/results/speed.md # null: only speed.json
 note: null # a line for the Markdown block (e.g. what else ran on the machine meanwhile)

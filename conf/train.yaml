@@ -32,6 +32,10 @@ ckpt_path: null # resume training from this checkpoint; `last`: the newest last.
 init_from: null # start from these network weights (fine-tuning); a checkpoint or an exported file
 # the metric returned to a Hydra sweeper (Optuna etc.) and used for the best checkpoint
 optimized_metric: val/epe
+# CPU: glibc keeps the memory a step frees, for the next step (utils.keep_freed_memory): steps
+# 12-20 % faster on the embedded default, peak RSS about 9 % higher. false: glibc's default.
+# The other entry points take +keep_freed_memory=false.
+keep_freed_memory: true
 
 # GPU fast paths, each off by default and each checked against the plain path
 # (tests/test_fast_paths.py). Mixed precision is Lightning's own flag: trainer.precision=bf16-mixed

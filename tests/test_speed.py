@@ -77,6 +77,7 @@ def test_json_record_has_every_field(speed_run):
     assert machine["threads"] == 1 and machine["torch"] == torch.__version__
     assert machine["cpu"] and machine["device"] == "cpu" and machine["device_name"]
     assert record["settings"]["teacher"]["max_keypoints"] == 16
+    assert record["settings"]["keep_freed_memory"] is True
     assert "clear_refs" in record["memory_method"] or "lower bound" in record["memory_method"]
     entry = record["models"]["gwcnet_cpu"]
     assert entry["parameters"] == 1_074_096
@@ -179,8 +180,49 @@ def test_markdown_without_icg_step():
         "models": {"m": {"train_step": {"batch": "1x32x64", "none": _fake_timing()}}},
     }
     block = markdown_block(record)
+    assert "freed memory returned to the system" in block  # a record from before the option
     assert "compile on" in block and "| `m` | 1x32x64 | 1.000 [1.000-1.000] | – |" in block
 
 
 def _fake_timing() -> dict:
     return {"median_s": 1.0, "min_s": 1.0, "max_s": 1.0, "peak_delta_mb": 3.0}
+
+
+_FAULTS_SCRIPT = """
+import resource, torch
+from icg_lightning.utils import keep_freed_memory
+
+torch.manual_seed(0)
+conv = torch.nn.Conv2d(16, 16, 3, padding=1)
+x = torch.randn(1, 16, 512, 1024)  # 32 MiB per activation, as large as glibc's mmap threshold
+
+def step():  # minor page faults of one training-like step
+    start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    y = torch.relu(conv(x))
+    (y * y).sum().backward()
+    del y
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - start
+
+before = [step() for _ in range(3)]
+applied = keep_freed_memory()
+after = [step() for _ in range(4)]  # the first ones grow the heap to the step's peak
+print(before[-1], applied, after[-1])
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
+def test_keep_freed_memory_reuses_the_pages_a_step_freed():
+    """Forward and backward of a convolution on 32 MiB activations, repeated: with glibc's
+    default every step maps its large buffers anew (about 82,000 minor faults here); after
+    ``keep_freed_memory`` the heap keeps them and a step settles at no fault at all."""
+    done = subprocess.run(
+        [sys.executable, "-c", _FAULTS_SCRIPT],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
+    before, applied, after = done.stdout.split()
+    assert applied == "True"
+    assert int(before) > 30_000, before  # every 4 KiB page of the large buffers, again
+    assert int(after) < 500, after

@@ -101,7 +101,13 @@ from icg_lightning.metrics import disparity_metrics
 from icg_lightning.module import StereoLitModule
 from icg_lightning.padding import unpad
 from icg_lightning.submission import KittiSubmission, write_kitti_png
-from icg_lightning.utils import entry_point, flush_denormals, one_line, user_error
+from icg_lightning.utils import (
+    entry_point,
+    flush_denormals,
+    keep_freed_memory,
+    one_line,
+    user_error,
+)
 from icg_lightning.viz import disparity_image, error_image, side_by_side
 
 log = logging.getLogger(__name__)
@@ -784,6 +790,8 @@ def predict(cfg: DictConfig) -> dict[str, Any]:
         ValueError, FileNotFoundError, CheckpointError: bad arguments, before any pair runs.
     """
     flush_denormals()
+    if cfg.get("keep_freed_memory", True):
+        keep_freed_memory()
     sources = [k for k in ("left", "right", "pairs", "data") if cfg.get(k) is not None]
     file_mode = bool({"left", "right"} & set(sources))
     if cfg.get("pairs") is not None and (file_mode or cfg.get("data") is not None):

@@ -49,7 +49,13 @@ from icg_lightning.module import StereoLitModule
 from icg_lightning.provenance import git_revision
 from icg_lightning.teacher_cache import entry_from_output, sample_teacher_output
 from icg_lightning.train import apply_fast_paths
-from icg_lightning.utils import CONF_DIR, data_option_config, entry_point, flush_denormals
+from icg_lightning.utils import (
+    CONF_DIR,
+    data_option_config,
+    entry_point,
+    flush_denormals,
+    keep_freed_memory,
+)
 
 log = logging.getLogger(__name__)
 
@@ -472,6 +478,8 @@ def run_speed(cfg: DictConfig, command: str | None = None) -> dict[str, Any]:
         torch.set_num_threads(int(cfg.threads))
     if cfg.get("flush_denormals", True):
         flush_denormals()
+    if cfg.get("keep_freed_memory", True):
+        keep_freed_memory()
     device = torch.device(cfg.device)
     _precision_context(cfg.precision, device)  # an unknown precision fails before any work
     stages = set(cfg.stages)
@@ -497,6 +505,7 @@ def run_speed(cfg: DictConfig, command: str | None = None) -> dict[str, Any]:
             "train_size": list(cfg.train_size),
             "stages": sorted(stages),
             "flush_denormals": bool(cfg.get("flush_denormals", True)),
+            "keep_freed_memory": bool(cfg.get("keep_freed_memory", True)),
             "teacher": _short(cfg.get("teacher")),
             "icg": _short(cfg.get("icg")),
             "inputs": (
@@ -559,6 +568,12 @@ def markdown_block(record: dict[str, Any]) -> str:
         f"{'on' if fast['channels_last'] else 'off'}, compile {'on' if fast['compile'] else 'off'}",
         f"- {s['warmup']} warm-up + {s['repeats']} timed calls each; seconds as median "
         f"[min-max]; git {revision}",
+        "- CPU allocator: freed memory "
+        + (
+            "kept for reuse (`keep_freed_memory`)"
+            if s.get("keep_freed_memory", False)
+            else "returned to the system (glibc's default)"
+        ),
         f"- command: `{record['command']}`",
         f"- training-step inputs: {s.get('inputs', 'random images')}",
     ]

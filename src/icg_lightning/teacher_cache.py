@@ -60,7 +60,7 @@ from tqdm import tqdm
 
 from icg_lightning.data.geometry import apply_geometry, geometry_of, invert_geometry
 from icg_lightning.data.io import read_image
-from icg_lightning.utils import entry_point, flush_denormals
+from icg_lightning.utils import entry_point, flush_denormals, keep_freed_memory
 
 log = logging.getLogger(__name__)
 
@@ -424,6 +424,8 @@ def fill_for_training(
 @entry_point
 def main(cfg: DictConfig) -> None:
     flush_denormals()
+    if cfg.get("keep_freed_memory", True):
+        keep_freed_memory()
     if not cfg.get("teacher") or not cfg.teacher.get("cache"):
         raise ValueError("say where the cache goes: teacher.cache=DIR (and a teacher)")
     datamodule = hydra.utils.instantiate(cfg.data)

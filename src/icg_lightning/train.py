@@ -33,6 +33,7 @@ from icg_lightning.utils import (
     eval_trainer_kwargs,
     flush_denormals,
     instantiate_list,
+    keep_freed_memory,
     run_benchmarks,
     save_prediction_picture,
     task_wrapper,
@@ -147,6 +148,8 @@ def build(cfg: DictConfig) -> tuple[pl.LightningDataModule, pl.LightningModule]:
 def train(cfg: DictConfig) -> dict[str, Any]:
     """Fit and test according to ``cfg``; returns the collected metrics."""
     flush_denormals()
+    if cfg.get("keep_freed_memory", True):
+        keep_freed_memory()
     out_dir = Path(cfg.paths.output_dir)
     write_run_info(cfg, out_dir)
     datamodule, module = build(cfg)

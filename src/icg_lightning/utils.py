@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import functools
 import json
 import logging
@@ -32,6 +34,7 @@ CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 __all__ = [
     "CONF_DIR",
     "flush_denormals",
+    "keep_freed_memory",
     "task_wrapper",
     "entry_point",
     "user_error",
@@ -60,6 +63,43 @@ def flush_denormals() -> bool:
         Whether the CPU supports it.
     """
     return torch.set_flush_denormal(True)
+
+
+# mallopt parameters (glibc's malloc.h)
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_MAX = -4
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc's malloc keep the memory a training step frees, for the next step to reuse.
+
+    By default glibc serves each allocation above its mmap threshold (at most 32 MiB) with a
+    fresh ``mmap`` and unmaps it on free, and gives the heap's free top back to the system.
+    A CPU training step allocates its activations and gradients anew, so every step then
+    touches fresh pages: a training step of the embedded default (gwcnet_cpu, 4x128x256)
+    took about 135,000 minor page faults, an ICG step with the teacher 300,000. With ``mmap``
+    off (``M_MMAP_MAX`` 0) and a trim threshold of 2 GiB, freed memory stays in the heap and
+    a step takes none. Measured side by side on 2 cores (``experiments/results/speed.md``,
+    2026-12-15): the ``icg=none`` step 1.12-1.25 s -> 0.99-1.01 s, the teacher 0.55 s ->
+    0.37-0.40 s; the process's peak RSS 1.47-1.49 GB -> 1.60-1.63 GB, since its resident
+    memory stays near the peak instead of shrinking between steps. Values are unchanged
+    (torch aligns its buffers itself). GPU memory is not touched (CUDA caches its own).
+
+    A no-op, returning False, where the C library is not glibc. Called by every entry point
+    unless ``keep_freed_memory=false``.
+
+    Returns:
+        Whether both settings were applied.
+    """
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (macOS, musl without mallopt, Windows)
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    # mallopt's value is an int: 2 GiB - 1 is the largest trim threshold it takes
+    return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
 
 
 def task_wrapper(task: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:
