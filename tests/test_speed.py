@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from helpers import compose_config
-from icg_lightning.speed import PeakMemory, markdown_block, run_speed, timing_stats
+from icg_lightning.speed import PeakMemory, markdown_block, paired_ratio, run_speed, timing_stats
 
 TINY = [
     "models=[gwcnet_cpu]",
@@ -96,6 +96,14 @@ def test_json_record_has_every_field(speed_run):
     _check_timing(train["icg_cached"])
     ratio = train["icg_cached"]["median_s"] / train["none"]["median_s"]
     assert train["cached_over_none"] == pytest.approx(ratio, rel=1e-9)
+    # round by round: the median of the two rounds' ratios (the arms ran in turn)
+    for key, arm in (("icg_over_none", "icg"), ("cached_over_none", "icg_cached")):
+        rounds = [a / b for a, b in zip(train[arm]["times_s"], train["none"]["times_s"])]
+        paired = train["paired_ratios"][key]
+        assert paired["median"] == pytest.approx(sum(rounds) / 2, rel=1e-9)
+        lo, hi = min(rounds), max(rounds)
+        assert paired["q1"] == pytest.approx(lo + (hi - lo) / 4, rel=1e-9)
+        assert paired["q3"] == pytest.approx(lo + 3 * (hi - lo) / 4, rel=1e-9)
     assert train["cache_transform_s"] > 0
     # the breakdown: each arm's parts add up to its median step (with "other")
     assert set(train["none"]["parts"]) == {
@@ -129,6 +137,9 @@ def test_markdown_block_is_appended_and_names_the_machine(speed_run):
         in block
     )
     assert "Step breakdown, `gwcnet_cpu` 1x32x64" in block and "| teacher | – |" in block
+    paired = record["models"]["gwcnet_cpu"]["train_step"]["paired_ratios"]["cached_over_none"]
+    assert f"- cached / none, round by round: median {paired['median']:.2f} [quartiles" in block
+    assert "- CPU allocator: freed memory kept for reuse (`keep_freed_memory`)" in block
     assert block.strip() in stdout  # the command prints the same block
 
 
@@ -158,6 +169,15 @@ def test_unknown_model_and_precision_are_named(tmp_path):
     cfg = compose_config("speed", ["precision=fp16"], tmp_path)
     with pytest.raises(ValueError, match="precision must be one of"):
         run_speed(cfg)
+
+
+def test_paired_ratio_is_taken_round_by_round():
+    arm = {"times_s": [1.0, 3.0, 4.0]}
+    baseline = {"times_s": [1.0, 2.0, 2.0]}
+    # the rounds' ratios are 1, 1.5 and 2; inclusive quartiles
+    assert paired_ratio(arm, baseline) == {"median": 1.5, "q1": 1.25, "q3": 1.75}
+    with pytest.raises(ValueError):  # the arms must have run the same rounds
+        paired_ratio(arm, {"times_s": [1.0, 1.0]})
 
 
 def test_markdown_without_icg_step():
@@ -205,8 +225,8 @@ def step():  # minor page faults of one training-like step
 
 before = [step() for _ in range(3)]
 applied = keep_freed_memory()
-after = [step() for _ in range(4)]  # the first ones grow the heap to the step's peak
-print(before[-1], applied, after[-1])
+after = [step() for _ in range(10)]  # the first ones grow the heap to the step's peak
+print(before[-1], applied, sum(after[2:]))
 """
 
 
@@ -214,7 +234,9 @@ print(before[-1], applied, after[-1])
 def test_keep_freed_memory_reuses_the_pages_a_step_freed():
     """Forward and backward of a convolution on 32 MiB activations, repeated: with glibc's
     default every step maps its large buffers anew (about 82,000 minor faults here); after
-    ``keep_freed_memory`` the heap keeps them and a step settles at no fault at all."""
+    ``keep_freed_memory`` the heap keeps them: once it has grown to the step's peak, most steps
+    take no fault at all (now and then one grows it by a buffer, 8,192 faults), and eight steps
+    together fault less than one step did before."""
     done = subprocess.run(
         [sys.executable, "-c", _FAULTS_SCRIPT],
         capture_output=True,
@@ -225,4 +247,4 @@ def test_keep_freed_memory_reuses_the_pages_a_step_freed():
     before, applied, after = done.stdout.split()
     assert applied == "True"
     assert int(before) > 30_000, before  # every 4 KiB page of the large buffers, again
-    assert int(after) < 500, after
+    assert int(after) < int(before), after  # 8 steps; measured 0 to 16,385

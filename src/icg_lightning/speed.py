@@ -97,6 +97,20 @@ def timing_stats(times: list[float], first: float) -> dict[str, Any]:
     }
 
 
+def paired_ratio(arm: dict[str, Any], baseline: dict[str, Any]) -> dict[str, float]:
+    """The ratio of two arms timed in turn, round by round: median and quartiles of
+    ``arm["times_s"][i] / baseline["times_s"][i]``.
+
+    Steps of one round ran within seconds of each other, so a change of the machine's speed
+    between rounds cancels in each round's ratio; the ratio of the two medians
+    (``icg_over_none``) only cancels it on average. On the 2-core CPU the medians' ratio of the
+    cached arm moved between 1.18 and 1.28 over seven runs of one command.
+    """
+    ratios = [a / b for a, b in zip(arm["times_s"], baseline["times_s"], strict=True)]
+    stats = timing_stats(ratios, ratios[0])
+    return {"median": stats["median_s"], "q1": stats["q1_s"], "q3": stats["q3_s"]}
+
+
 def _time(fn: Callable[[], object], warmup: int, repeats: int, device: torch.device) -> dict:
     """``warmup`` untimed calls, then ``repeats`` timed calls of ``fn`` (at least one)."""
     times = []
@@ -387,7 +401,8 @@ def _train(net: nn.Module, cfg: DictConfig, device: torch.device) -> dict[str, A
     """Training step with ``icg=none`` (``none``), with ``cfg.icg`` + ``cfg.teacher`` (``icg``)
     and with the teacher's outputs already in the batch, as ``teacher.cache`` brings them
     (``icg_cached``), timed in turn (:func:`_time_arms`); the ratios of the medians
-    ``icg_over_none`` and ``cached_over_none``, the teacher's median time inside the ICG step
+    ``icg_over_none`` and ``cached_over_none`` (and the same ratios round by round,
+    ``paired_ratios``: :func:`paired_ratio`), the teacher's median time inside the ICG step
     ``teacher_s`` and its share ``teacher_share``. ``cache_transform_s``: the time the loader's
     workers spend per batch bringing the cached outputs to the samples
     (:func:`~icg_lightning.teacher_cache.sample_teacher_output`), which is not in the cached
@@ -415,6 +430,10 @@ def _train(net: nn.Module, cfg: DictConfig, device: torch.device) -> dict[str, A
     teacher_s = result["icg"]["parts"]["teacher"]
     result["icg_over_none"] = result["icg"]["median_s"] / result["none"]["median_s"]
     result["cached_over_none"] = result["icg_cached"]["median_s"] / result["none"]["median_s"]
+    result["paired_ratios"] = {
+        "icg_over_none": paired_ratio(result["icg"], result["none"]),
+        "cached_over_none": paired_ratio(result["icg_cached"], result["none"]),
+    }
     result["teacher_s"] = teacher_s
     result["teacher_share"] = teacher_s / result["icg"]["median_s"]
     result["icg_parameters"] = sum(p.numel() for p in module.icg.parameters())
@@ -641,6 +660,14 @@ def markdown_block(record: dict[str, Any]) -> str:
                     f"{t[a]['parts'][label]:.3f}" if label in t[a]["parts"] else "–" for a in arms
                 )
                 lines.append(f"| {label} | {cells} |")
+            if "paired_ratios" in t:
+                lines.append("")
+                for key, label in (("icg_over_none", "ICG"), ("cached_over_none", "cached")):
+                    r = t["paired_ratios"][key]
+                    lines.append(
+                        f"- {label} / none, round by round: median {r['median']:.2f} "
+                        f"[quartiles {r['q1']:.2f}-{r['q3']:.2f}]"
+                    )
             if "cache_transform_s" in t:
                 lines.append(
                     f"\nThe loader's workers bring the cached outputs to the batch's samples in "
