@@ -31,10 +31,9 @@ from icg_lightning.report import write_pictures, write_report
 from icg_lightning.utils import (
     entry_point,
     eval_trainer_kwargs,
-    flush_denormals,
-    keep_freed_memory,
     run_benchmarks,
     task_wrapper,
+    tune_cpu,
     write_results,
 )
 
@@ -44,9 +43,7 @@ log = logging.getLogger(__name__)
 @task_wrapper
 def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
     """Evaluate ``cfg.ckpt_path`` on ``cfg.data`` and ``cfg.test_benchmarks``; the results."""
-    flush_denormals()
-    if cfg.get("keep_freed_memory", True):
-        keep_freed_memory()
+    tune_cpu(cfg)
     if cfg.get("seed") is not None:
         pl.seed_everything(cfg.seed, workers=True)
     ckpt = load_checkpoint(cfg.ckpt_path)

@@ -103,9 +103,8 @@ from icg_lightning.padding import unpad
 from icg_lightning.submission import KittiSubmission, write_kitti_png
 from icg_lightning.utils import (
     entry_point,
-    flush_denormals,
-    keep_freed_memory,
     one_line,
+    tune_cpu,
     user_error,
 )
 from icg_lightning.viz import disparity_image, error_image, side_by_side
@@ -789,9 +788,7 @@ def predict(cfg: DictConfig) -> dict[str, Any]:
         PredictionFailed: after every pair ran, when some failed (``results`` holds the above).
         ValueError, FileNotFoundError, CheckpointError: bad arguments, before any pair runs.
     """
-    flush_denormals()
-    if cfg.get("keep_freed_memory", True):
-        keep_freed_memory()
+    tune_cpu(cfg)
     sources = [k for k in ("left", "right", "pairs", "data") if cfg.get(k) is not None]
     file_mode = bool({"left", "right"} & set(sources))
     if cfg.get("pairs") is not None and (file_mode or cfg.get("data") is not None):

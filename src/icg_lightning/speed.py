@@ -53,8 +53,7 @@ from icg_lightning.utils import (
     CONF_DIR,
     data_option_config,
     entry_point,
-    flush_denormals,
-    keep_freed_memory,
+    tune_cpu,
 )
 
 log = logging.getLogger(__name__)
@@ -495,10 +494,7 @@ def run_speed(cfg: DictConfig, command: str | None = None) -> dict[str, Any]:
     """
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.threads))
-    if cfg.get("flush_denormals", True):
-        flush_denormals()
-    if cfg.get("keep_freed_memory", True):
-        keep_freed_memory()
+    tune_cpu(cfg)
     device = torch.device(cfg.device)
     _precision_context(cfg.precision, device)  # an unknown precision fails before any work
     stages = set(cfg.stages)

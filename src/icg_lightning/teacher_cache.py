@@ -60,7 +60,7 @@ from tqdm import tqdm
 
 from icg_lightning.data.geometry import apply_geometry, geometry_of, invert_geometry
 from icg_lightning.data.io import read_image
-from icg_lightning.utils import entry_point, flush_denormals, keep_freed_memory
+from icg_lightning.utils import entry_point, tune_cpu
 
 log = logging.getLogger(__name__)
 
@@ -160,7 +160,10 @@ class TeacherCache:
     def path(self, files: Mapping[str, str | Path]) -> Path:
         """Where the pair's entry lives: its name hashes :meth:`key`, so a changed file (size or
         time) or setting (the folder) points elsewhere and finds nothing."""
-        return self.folder / f"{_hash(self.key(files), 24)}.pt"
+        return self._file(self.key(files))
+
+    def _file(self, key: dict[str, Any]) -> Path:
+        return self.folder / f"{_hash(key, 24)}.pt"
 
     def load(self, files: Mapping[str, str | Path]) -> dict[str, Any] | None:
         """The stored entry of a pair, or ``None`` when there is none for these files."""
@@ -178,7 +181,7 @@ class TeacherCache:
         if not info.is_file():
             info.write_text(json.dumps(self.settings, indent=1, sort_keys=True, default=str))
         key = self.key(files)
-        path = self.folder / f"{_hash(key, 24)}.pt"
+        path = self._file(key)
         tmp = path.with_suffix(f".tmp{os.getpid()}")
         torch.save({**entry, "key": key}, tmp)
         os.replace(tmp, path)
@@ -423,9 +426,7 @@ def fill_for_training(
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="teacher_cache")
 @entry_point
 def main(cfg: DictConfig) -> None:
-    flush_denormals()
-    if cfg.get("keep_freed_memory", True):
-        keep_freed_memory()
+    tune_cpu(cfg)
     if not cfg.get("teacher") or not cfg.teacher.get("cache"):
         raise ValueError("say where the cache goes: teacher.cache=DIR (and a teacher)")
     datamodule = hydra.utils.instantiate(cfg.data)

@@ -31,12 +31,11 @@ from icg_lightning.teacher_cache import fill_for_training, teacher_settings
 from icg_lightning.utils import (
     entry_point,
     eval_trainer_kwargs,
-    flush_denormals,
     instantiate_list,
-    keep_freed_memory,
     run_benchmarks,
     save_prediction_picture,
     task_wrapper,
+    tune_cpu,
     write_results,
 )
 
@@ -147,9 +146,7 @@ def build(cfg: DictConfig) -> tuple[pl.LightningDataModule, pl.LightningModule]:
 @task_wrapper
 def train(cfg: DictConfig) -> dict[str, Any]:
     """Fit and test according to ``cfg``; returns the collected metrics."""
-    flush_denormals()
-    if cfg.get("keep_freed_memory", True):
-        keep_freed_memory()
+    tune_cpu(cfg)
     out_dir = Path(cfg.paths.output_dir)
     write_run_info(cfg, out_dir)
     datamodule, module = build(cfg)

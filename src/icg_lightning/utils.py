@@ -35,6 +35,7 @@ __all__ = [
     "CONF_DIR",
     "flush_denormals",
     "keep_freed_memory",
+    "tune_cpu",
     "task_wrapper",
     "entry_point",
     "user_error",
@@ -100,6 +101,15 @@ def keep_freed_memory() -> bool:
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     # mallopt's value is an int: 2 GiB - 1 is the largest trim threshold it takes
     return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
+
+
+def tune_cpu(cfg: DictConfig) -> None:
+    """What every entry point sets first: :func:`flush_denormals` and :func:`keep_freed_memory`,
+    each unless ``cfg`` turns it off (``flush_denormals=false``, ``keep_freed_memory=false``)."""
+    if cfg.get("flush_denormals", True):
+        flush_denormals()
+    if cfg.get("keep_freed_memory", True):
+        keep_freed_memory()
 
 
 def task_wrapper(task: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:
