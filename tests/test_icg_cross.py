@@ -1,7 +1,10 @@
 """D_cross: descriptor sampling, assignment layouts, masking, layer counts."""
 
+import math
+
 import pytest
 import torch
+import torch.nn.functional as F
 from torch.autograd import gradcheck
 
 from icg_lightning.icg import make_cross_decoder, sample_descriptors
@@ -107,3 +110,67 @@ def test_gradients_reach_both_feature_maps():
     log_p[0, :6, :5].sum().backward()
     assert fl.grad[0].abs().sum() > 0 and fr.grad[0].abs().sum() > 0
     assert torch.isfinite(fl.grad).all()
+
+
+def _padded_reference(dec, fl, fr, kl, kr, ml, mr, stride, sl, sr):
+    """``dec`` computed view by view on the padded ``[B, K, dim]`` layout, padded rows and all:
+    the plain form of the decoder, which the packed one (``ViewTokens``) must equal."""
+
+    def block(blk, x, source, source_mask):
+        b, k, d = x.shape
+        heads = blk.num_heads
+        q = blk.to_q(x).view(b, k, heads, d // heads).transpose(1, 2)
+        kv = blk.to_kv(source).view(b, source.shape[1], 2, heads, d // heads)
+        key, value = kv.permute(2, 0, 3, 1, 4)
+        message = F.scaled_dot_product_attention(
+            q, key, value, attn_mask=source_mask[:, None, None, :]
+        )
+        message = blk.merge(message.transpose(1, 2).reshape(b, k, d))
+        return x + blk.mlp(torch.cat([x, message], dim=-1))
+
+    height, width = fl.shape[-2] * stride, fl.shape[-1] * stride
+    x_l = dec._embed(sample_descriptors(fl, kl, stride), kl, sl, height, width)
+    x_r = dec._embed(sample_descriptors(fr, kr, stride), kr, sr, height, width)
+    for self_block, cross_block in zip(dec.self_blocks, dec.cross_blocks):
+        x_l, x_r = block(self_block, x_l, x_l, ml), block(self_block, x_r, x_r, mr)
+        x_l, x_r = block(cross_block, x_l, x_r, mr), block(cross_block, x_r, x_l, ml)
+    scores = dec.final_proj(x_l) @ dec.final_proj(x_r).transpose(1, 2) / math.sqrt(dec.dim)
+    return log_sinkhorn(scores, dec.bin_score, ml, mr, dec.sinkhorn_iters)
+
+
+def test_packed_decoder_equals_the_padded_view_by_view_pass():
+    # K = 6 left and N = 5 right slots, image 1 with padding on both sides: the packed layout
+    # pads both views to T = 6 and runs the per-keypoint layers on the 6+5+4+3 real ones only.
+    torch.manual_seed(0)
+    dec = make_cross_decoder(8, 2, dim=16, num_heads=2)
+    fl, fr, kl, kr, ml, mr, sl, sr = _inputs()
+    grads = []
+    outputs = []
+    for forward in (dec, lambda *args: _padded_reference(dec, *args)):
+        feats_l, feats_r = fl.clone().requires_grad_(), fr.clone().requires_grad_()
+        log_p = forward(feats_l, feats_r, kl, kr, ml, mr, 4, sl, sr)
+        finite = torch.isfinite(log_p)
+        (log_p[finite] * torch.linspace(-1, 1, int(finite.sum()))).sum().backward()
+        outputs.append(log_p.detach())
+        grads.append((feats_l.grad, feats_r.grad, dec.cross_blocks[1].to_kv.weight.grad.clone()))
+        dec.zero_grad()
+    packed, reference = outputs
+    assert torch.equal(torch.isfinite(packed), torch.isfinite(reference))
+    finite = torch.isfinite(reference)
+    assert torch.allclose(packed[finite], reference[finite], atol=1e-5)
+    for got, want in zip(*grads):
+        assert want.abs().max() > 0
+        assert torch.allclose(got, want, atol=1e-6, rtol=1e-4)
+
+
+def test_packed_decoder_with_a_view_without_keypoints():
+    # Image 1's right view has none: its left keypoints attend to padding (no NaN) and all of
+    # their mass goes to the dustbin; image 0 is unaffected by image 1.
+    dec = make_cross_decoder(8, 1, dim=16, num_heads=2)
+    fl, fr, kl, kr, ml, mr, sl, sr = _inputs()
+    mr[1] = False
+    log_p = dec(fl, fr, kl, kr, ml, mr, 4, sl, sr)
+    assert not torch.isnan(log_p).any()
+    assert torch.allclose(log_p[1, :4, -1].exp(), torch.ones(4), atol=1e-5)
+    alone = dec(fl[:1], fr[:1], kl[:1], kr[:1], ml[:1], mr[:1], 4, sl[:1], sr[:1])
+    assert torch.allclose(log_p[0], alone[0], atol=1e-5)

@@ -13,6 +13,14 @@ self-attention and cross-attention layers"):
    "layer" of SuperGlue's and LightGlue's configs), so the default 4 is 8 attention blocks. Each
    block is SuperGlue's attentional propagation ``x + MLP([x, MHA(x, source)])``; the cross block
    is shared by both directions. Padded keypoints are masked out as attention keys.
+
+How the work is laid out (:class:`ViewTokens`): both views of the batch run through every block
+at once, as ``2B`` images (left views first), and every per-keypoint layer (the projections,
+LayerNorms, MLPs) runs on the real keypoints only, packed into one ``[P, dim]`` sequence; only the
+attention itself sees the padded ``[2B, T, dim]`` layout it needs. Training crops hold very
+different numbers of keypoints (the synthetic 128x256 crops: 6 to 148 in one batch), so about a
+third of the padded tokens are padding; per keypoint the arithmetic is the one of a view-by-view,
+padded pass (tested against it), without computing the padded rows.
 5. A final projection, scores ``<d_i, d_j> / sqrt(dim)``, log-domain Sinkhorn with a learned
    dustbin score (see ``assignment.py`` for why Sinkhorn).
 
@@ -37,6 +45,7 @@ __all__ = [
     "AttentionDecoder",
     "CosineAssignment",
     "KeypointEncoder",
+    "ViewTokens",
     "make_cross_decoder",
     "normalize_keypoints",
     "sample_descriptors",
@@ -98,15 +107,83 @@ class KeypointEncoder(nn.Module):
         return self.mlp(x)
 
 
+class ViewTokens:
+    """The keypoints of both views of a batch: padded ``[2B, T]`` for attention, packed ``[P]``
+    (the real ones only) for every per-keypoint layer.
+
+    Image ``i < B`` is the left view of pair ``i``, image ``B + i`` its right view; ``T`` is the
+    larger of the two views' keypoint counts.
+
+    Args:
+        mask_l: ``[B, K]`` bool, False on padding.
+        mask_r: ``[B, N]`` bool.
+    """
+
+    def __init__(self, mask_l: Tensor, mask_r: Tensor) -> None:
+        self.pairs = mask_l.shape[0]
+        self.sizes = (mask_l.shape[1], mask_r.shape[1])  # K, N
+        self.length = max(self.sizes)
+        self.mask = torch.cat([self.pad(mask_l), self.pad(mask_r)])  # [2B, T]
+        self.index = self.mask.flatten().nonzero().squeeze(1)  # [P] into the flattened [2B*T]
+        self._keys = {
+            False: self._attend(self.mask),
+            True: self._attend(self.swap_views(self.mask)),
+        }
+
+    def pad(self, x: Tensor) -> Tensor:
+        """``[B, K, ...]`` -> ``[B, T, ...]`` with zeros (False) appended along dim 1."""
+        missing = self.length - x.shape[1]
+        if not missing:
+            return x
+        return torch.cat([x, x.new_zeros(x.shape[0], missing, *x.shape[2:])], dim=1)
+
+    def pack_views(self, left: Tensor, right: Tensor) -> Tensor:
+        """``[B, K, ...]`` and ``[B, N, ...]`` of the two views -> ``[P, ...]``."""
+        return self.pack(torch.cat([self.pad(left), self.pad(right)]))
+
+    def unpack_views(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``[P, c]`` -> ``([B, K, c], [B, N, c])``, zeros on padding."""
+        padded = self.unpack(x)
+        k, n = self.sizes
+        return padded[: self.pairs, :k], padded[self.pairs :, :n]
+
+    def pack(self, x: Tensor) -> Tensor:
+        """``[2B, T, ...]`` -> ``[P, ...]``: the real keypoints, left views first."""
+        return x.flatten(0, 1).index_select(0, self.index)
+
+    def unpack(self, x: Tensor) -> Tensor:
+        """``[P, c]`` -> ``[2B, T, c]``, zeros on padding."""
+        out = x.new_zeros(self.mask.numel(), x.shape[-1])
+        return out.index_copy(0, self.index, x).view(*self.mask.shape, x.shape[-1])
+
+    def swap_views(self, x: Tensor) -> Tensor:
+        """Each image's other view: left and right halves of dim 0 exchanged."""
+        return torch.cat([x[self.pairs :], x[: self.pairs]])
+
+    def keys(self, cross: bool) -> Tensor:
+        """``[2B, 1, 1, T]`` bool: which keys each image's queries attend to (its own view's
+        keypoints, or with ``cross`` the other view's)."""
+        return self._keys[cross]
+
+    @staticmethod
+    def _attend(mask: Tensor) -> Tensor:
+        # A source with no real keypoint would make every key masked (NaN softmax): let such an
+        # image attend to its zeroed padding instead; its rows have no real column anyway.
+        empty = ~mask.any(dim=1, keepdim=True)
+        return (mask | empty)[:, None, None, :]
+
+
 class AttentionBlock(nn.Module):
     """Attentional propagation ``x + MLP([x, MHA(x, source)])`` with masked keys.
+
+    The source is the image's own view (self-attention) or its other view (``cross``).
 
     Args:
         dim: descriptor width (divisible by ``num_heads``).
         num_heads: attention heads.
 
     Shape:
-        ``x [B, K, dim]``, ``source [B, N, dim]``, ``source_mask [B, N]`` -> ``[B, K, dim]``.
+        ``x [P, dim]`` packed keypoints of both views (:class:`ViewTokens`) -> ``[P, dim]``.
     """
 
     def __init__(self, dim: int, num_heads: int) -> None:
@@ -121,19 +198,17 @@ class AttentionBlock(nn.Module):
             nn.Linear(2 * dim, 2 * dim), nn.LayerNorm(2 * dim), nn.GELU(), nn.Linear(2 * dim, dim)
         )
 
-    def forward(self, x: Tensor, source: Tensor, source_mask: Tensor) -> Tensor:
-        b, k, d = x.shape
-        heads = self.num_heads
-        q = self.to_q(x).view(b, k, heads, d // heads).transpose(1, 2)
-        kv = self.to_kv(source).view(b, source.shape[1], 2, heads, d // heads)
-        key, value = kv.permute(2, 0, 3, 1, 4)
-        # A source with no real keypoint would make every key masked (NaN softmax): let such an
-        # image attend to its zeroed padding instead; its rows have no real column anyway.
-        empty = ~source_mask.any(dim=1, keepdim=True)
-        attend = (source_mask | empty)[:, None, None, :]
-        message = F.scaled_dot_product_attention(q, key, value, attn_mask=attend)
-        message = self.merge(message.transpose(1, 2).reshape(b, k, d))
-        return x + self.mlp(torch.cat([x, message], dim=-1))
+    def forward(self, x: Tensor, tokens: ViewTokens, cross: bool = False) -> Tensor:
+        images, length = tokens.mask.shape
+        heads, d = self.num_heads, x.shape[-1]
+        q = tokens.unpack(self.to_q(x)).view(images, length, heads, d // heads).transpose(1, 2)
+        kv = tokens.unpack(self.to_kv(x))
+        if cross:
+            kv = tokens.swap_views(kv)
+        key, value = kv.view(images, length, 2, heads, d // heads).permute(2, 0, 3, 1, 4)
+        message = F.scaled_dot_product_attention(q, key, value, attn_mask=tokens.keys(cross))
+        message = tokens.pack(message.transpose(1, 2).reshape(images, length, d))
+        return x + self.mlp(torch.cat([x, self.merge(message)], dim=-1))
 
 
 def make_cross_decoder(
@@ -253,28 +328,39 @@ class AttentionDecoder(nn.Module):
             stride: feature stride.
             scores_l, scores_r: ``[B, K]``, ``[B, N]`` teacher scores (ones if omitted).
         """
-        desc_l = sample_descriptors(feats_l, kpts_l, stride) * mask_l[..., None]
-        desc_r = sample_descriptors(feats_r, kpts_r, stride) * mask_r[..., None]
+        tokens = ViewTokens(mask_l, mask_r)
+        desc = tokens.pack_views(
+            sample_descriptors(feats_l, kpts_l, stride), sample_descriptors(feats_r, kpts_r, stride)
+        )
+        kpts = tokens.pack_views(kpts_l, kpts_r)
+        scores = None
+        if self.use_scores:
+            scores = tokens.pack_views(
+                torch.ones_like(kpts_l[..., 0]) if scores_l is None else scores_l,
+                torch.ones_like(kpts_r[..., 0]) if scores_r is None else scores_r,
+            )
         height, width = feats_l.shape[-2] * stride, feats_l.shape[-1] * stride
-        x_l = self._embed(desc_l, kpts_l, scores_l, height, width) * mask_l[..., None]
-        x_r = self._embed(desc_r, kpts_r, scores_r, height, width) * mask_r[..., None]
+        x = self._embed(desc, kpts, scores, height, width)
         for self_block, cross_block in zip(self.self_blocks, self.cross_blocks):
-            x_l, x_r = self_block(x_l, x_l, mask_l), self_block(x_r, x_r, mask_r)
-            x_l, x_r = cross_block(x_l, x_r, mask_r), cross_block(x_r, x_l, mask_l)
+            x = self_block(x, tokens)
+            x = cross_block(x, tokens, cross=True)
         # The final projection and the scores in float32 under mixed precision, as the
         # assignment that reads them (assignment.py); the attention layers above may be bf16.
-        with autocast_off(x_l):
-            d_l, d_r = self.final_proj(full_precision(x_l)), self.final_proj(full_precision(x_r))
+        with autocast_off(x):
+            d_l, d_r = tokens.unpack_views(self.final_proj(full_precision(x)))
             scores = d_l @ d_r.transpose(1, 2) / math.sqrt(self.dim)
         return log_sinkhorn(scores, self.bin_score, mask_l, mask_r, self.sinkhorn_iters)
 
     def _embed(
         self, desc: Tensor, kpts: Tensor, scores: Tensor | None, height: int, width: int
     ) -> Tensor:
-        """Projected descriptor plus keypoint encoding: ``[B, K, dim]``."""
+        """Projected descriptor plus keypoint encoding.
+
+        Shape:
+            ``desc [..., C]``, ``kpts [..., 2]``, ``scores [...]`` (``None`` without
+            ``use_scores``) -> ``[..., dim]``.
+        """
         position = normalize_keypoints(kpts, height, width).to(desc.dtype)
         if self.use_scores:
-            if scores is None:
-                scores = torch.ones_like(position[..., 0])
             position = torch.cat([position, scores[..., None].to(desc.dtype)], dim=-1)
         return self.input_proj(self.input_norm(desc)) + self.keypoint_encoder(position)
