@@ -13,6 +13,13 @@ self-attention and cross-attention layers"):
    "layer" of SuperGlue's and LightGlue's configs), so the default 4 is 8 attention blocks. Each
    block is SuperGlue's attentional propagation ``x + MLP([x, MHA(x, source)])``; the cross block
    is shared by both directions. Padded keypoints are masked out as attention keys.
+5. A final projection, scores ``<d_i, d_j> / sqrt(dim)``, log-domain Sinkhorn with a learned
+   dustbin score (see ``assignment.py`` for why Sinkhorn).
+
+That is :class:`AttentionDecoder`. With ``num_layers == 0`` (the paper's ablation) steps 2-4
+vanish: :class:`CosineAssignment` gives ``P'`` as the dual softmax of the cosine similarities of
+the raw sampled features over a learned temperature, with a learned dustbin score (exactly two
+parameters). :func:`make_cross_decoder` picks one from the number of layers.
 
 How the work is laid out (:class:`ViewTokens`): both views of the batch run through every block
 at once, as ``2B`` images (left views first), and every per-keypoint layer (the projections,
@@ -21,13 +28,6 @@ attention itself sees the padded ``[2B, T, dim]`` layout it needs. Training crop
 different numbers of keypoints (the synthetic 128x256 crops: 6 to 148 in one batch), so about a
 third of the padded tokens are padding; per keypoint the arithmetic is the one of a view-by-view,
 padded pass (tested against it), without computing the padded rows.
-5. A final projection, scores ``<d_i, d_j> / sqrt(dim)``, log-domain Sinkhorn with a learned
-   dustbin score (see ``assignment.py`` for why Sinkhorn).
-
-That is :class:`AttentionDecoder`. With ``num_layers == 0`` (the paper's ablation) steps 2-4
-vanish: :class:`CosineAssignment` gives ``P'`` as the dual softmax of the cosine similarities of
-the raw sampled features over a learned temperature, with a learned dustbin score (exactly two
-parameters). :func:`make_cross_decoder` picks one from the number of layers.
 """
 
 from __future__ import annotations
