@@ -333,14 +333,14 @@ class AttentionDecoder(nn.Module):
             sample_descriptors(feats_l, kpts_l, stride), sample_descriptors(feats_r, kpts_r, stride)
         )
         kpts = tokens.pack_views(kpts_l, kpts_r)
-        scores = None
+        kp_scores = None
         if self.use_scores:
-            scores = tokens.pack_views(
+            kp_scores = tokens.pack_views(
                 torch.ones_like(kpts_l[..., 0]) if scores_l is None else scores_l,
                 torch.ones_like(kpts_r[..., 0]) if scores_r is None else scores_r,
             )
         height, width = feats_l.shape[-2] * stride, feats_l.shape[-1] * stride
-        x = self._embed(desc, kpts, scores, height, width)
+        x = self._embed(desc, kpts, kp_scores, height, width)
         for self_block, cross_block in zip(self.self_blocks, self.cross_blocks):
             x = self_block(x, tokens)
             x = cross_block(x, tokens, cross=True)
