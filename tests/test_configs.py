@@ -269,3 +269,31 @@ def test_benchmark_config_composes_options_that_are_diffs(tmp_path, name):
     assert "defaults" not in data and data.batch_size == 8
     assert data.train_dataset.transform.crop_size == [320, 736]
     assert data.root.startswith(str(tmp_path))  # ${paths.data_dir} resolved against the run
+
+
+def test_default_optimizer_is_fused_adam_and_steps_as_the_plain_loop(tmp_path):
+    """The embedded default's Adam is the fused kernel, and it moves parameters as the
+    per-tensor loop does (same hyperparameters, same gradients, 5 steps)."""
+    cfg = compose_config("train", [], tmp_path)
+    torch.manual_seed(0)
+    shapes = [(64, 32, 3, 3), (64,), (128, 64), (1,)]
+    start = [torch.randn(s) for s in shapes]
+    grads = [[torch.randn(s) for s in shapes] for _ in range(5)]
+
+    def run(factory):
+        params = [torch.nn.Parameter(p.clone()) for p in start]
+        opt = factory(params=params)
+        for step in grads:
+            for p, g in zip(params, step):
+                p.grad = g.clone()
+            opt.step()
+        return opt, params
+
+    fused_opt, fused = run(hydra.utils.instantiate(cfg.optim.optimizer))
+    assert isinstance(fused_opt, torch.optim.Adam) and fused_opt.param_groups[0]["fused"] is True
+    loop_opt, loop = run(
+        lambda params: torch.optim.Adam(params, lr=cfg.optim.lr, betas=(0.9, 0.999), foreach=False)
+    )
+    for a, b, p0 in zip(fused, loop, start):
+        assert not torch.equal(a, p0)  # the steps moved the parameters
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)

@@ -8,7 +8,7 @@ import torch.nn.functional as F
 from torch.autograd import gradcheck
 
 from icg_lightning.icg import make_cross_decoder, sample_descriptors
-from icg_lightning.icg.assignment import log_dual_softmax, log_sinkhorn
+from icg_lightning.icg.assignment import SinkhornPotentials, log_dual_softmax, log_sinkhorn
 
 
 def test_sampling_hits_cell_centres_and_interpolates():
@@ -89,6 +89,57 @@ def test_empty_side_sends_everything_to_the_dustbin():
     log_p = log_sinkhorn(scores, torch.tensor(0.0), mask_l, mask_r, iters=5)
     assert torch.allclose(log_p[0, :3, 2].exp(), torch.ones(3))
     assert torch.isinf(log_p[0, :, :2]).all()
+
+
+def _unrolled_potentials(couplings, log_mu, log_nu, iters):
+    """The Sinkhorn iterations as plain autograd operations: the reference of the hand-written
+    backward."""
+    u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)
+    for _ in range(iters):
+        u = log_mu - torch.logsumexp(couplings + v[:, None, :], dim=2)
+        v = log_nu - torch.logsumexp(couplings + u[:, :, None], dim=1)
+    return u, v
+
+
+def test_sinkhorn_potentials_gradcheck_float64():
+    torch.manual_seed(0)
+    couplings = torch.randn(2, 4, 5, dtype=torch.float64, requires_grad=True)
+    log_mu = torch.randn(2, 4, dtype=torch.float64, requires_grad=True)
+    log_nu = torch.randn(2, 5, dtype=torch.float64, requires_grad=True)
+    for iters in (1, 3):
+
+        def potentials(c, a, b, iters=iters):
+            return SinkhornPotentials.apply(c, a, b, iters)
+
+        assert gradcheck(potentials, (couplings, log_mu, log_nu))
+
+
+def test_sinkhorn_potentials_equal_the_autograd_unrolled_iterations(monkeypatch):
+    """On a padded batch like the decoder's (a padded row and column block, an image with no
+    right keypoint), in float32: the same potentials, and the gradient of a loss on ``log P'``
+    equal to autograd's through the unrolled loop."""
+    torch.manual_seed(0)
+    scores = 3 * torch.randn(3, 9, 11)
+    mask_l = torch.arange(9)[None] < torch.tensor([[9], [5], [4]])
+    mask_r = torch.arange(11)[None] < torch.tensor([[11], [7], [0]])
+    bin_score = torch.tensor(0.7)
+    weights = torch.randn(3, 10, 12)
+
+    def grads(potentials):
+        leaf = scores.clone().requires_grad_()
+        with monkeypatch.context() as patch:
+            patch.setattr(SinkhornPotentials, "apply", potentials)
+            log_p = log_sinkhorn(leaf, bin_score, mask_l, mask_r, iters=20)
+        finite = torch.where(log_p.isfinite(), log_p, 0.0)
+        (finite * weights).sum().backward()
+        return log_p.detach(), leaf.grad
+
+    ref_log_p, ref_grad = grads(_unrolled_potentials)
+    log_p, grad = grads(SinkhornPotentials.apply)
+    assert torch.equal(log_p, ref_log_p)
+    torch.testing.assert_close(grad, ref_grad, rtol=1e-4, atol=1e-5 * ref_grad.abs().max())
+    assert grad[1, 5:].abs().max() == 0 and grad[1, :, 7:].abs().max() == 0  # padding
+    assert grad[2].abs().max() == 0  # no right keypoint: every left one is in the dustbin
 
 
 def test_dual_softmax_hand_computed():

@@ -61,6 +61,31 @@ def test_decoder_parameter_count_and_prior():
     assert torch.allclose(prob, torch.full_like(prob, 0.01))
 
 
+def test_decoder_on_the_cpu_runs_nhwc_with_the_values_of_the_nchw_pass():
+    """The CPU forward converts to channels_last; outputs and every gradient equal the plain
+    NCHW composition of the same layers (training mode: batch statistics)."""
+    torch.manual_seed(0)
+    dec = IntraDecoder(32, 2, 4).train()
+    feats = torch.randn(2, 32, 6, 10)
+    grad_out = torch.randn(2, 1, 24, 40)
+
+    def run(forward):
+        x = feats.clone().requires_grad_()
+        dec.zero_grad()
+        out = forward(x)
+        out.backward(grad_out)
+        return out.detach(), x.grad, [p.grad.clone() for p in dec.parameters()], x
+
+    out, dx, grads, x = run(dec)
+    ref_out, ref_dx, ref_grads, _ = run(lambda t: dec.shuffle(dec.head(dec.blocks(t))))
+    assert x.is_contiguous()  # the caller's tensor keeps its layout
+    torch.testing.assert_close(out, ref_out, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(dx, ref_dx, rtol=1e-4, atol=1e-5)
+    for g, ref in zip(grads, ref_grads):
+        torch.testing.assert_close(g, ref, rtol=1e-4, atol=1e-5)
+    assert dx.abs().sum() > 0
+
+
 def test_pixel_shuffle_places_cell_channels_row_major():
     dec = IntraDecoder(16, 0, 2)
     with torch.no_grad():

@@ -38,6 +38,7 @@ __all__ = [
     "log_dual_softmax",
     "log_sinkhorn",
     "pair_mask",
+    "SinkhornPotentials",
 ]
 
 # The log-score of a masked entry, the one value every function of the heads fills with:
@@ -125,7 +126,8 @@ def log_sinkhorn(
         bin_score: scalar learned dustbin score.
         mask_l: ``[B, K]`` bool, True for real left keypoints.
         mask_r: ``[B, N]`` bool, True for real right keypoints.
-        iters: Sinkhorn iterations (every one is kept for backprop: memory grows with it).
+        iters: Sinkhorn iterations, backpropagated through as unrolled
+            (:class:`SinkhornPotentials`, whose memory does not grow with them).
 
     Returns:
         ``log P'`` ``[B, K+1, N+1]``, ``-inf`` on padded rows/cols and on the corner; float32
@@ -142,13 +144,72 @@ def log_sinkhorn(
     bin_col = torch.where(m > 0, m.clamp(min=1.0).log() + norm, fill)
     log_mu = torch.cat([torch.where(mask_l, norm[:, None], _FILL), bin_row[:, None]], dim=1)
     log_nu = torch.cat([torch.where(mask_r, norm[:, None], _FILL), bin_col[:, None]], dim=1)
-    u = torch.zeros_like(log_mu)
-    v = torch.zeros_like(log_nu)
-    for _ in range(iters):
-        u = log_mu - torch.logsumexp(couplings + v[:, None, :], dim=2)
-        v = log_nu - torch.logsumexp(couplings + u[:, :, None], dim=1)
+    u, v = SinkhornPotentials.apply(couplings, log_mu, log_nu, iters)
     log_p = couplings + u[:, :, None] + v[:, None, :] - norm[:, None, None]
     return _finalise(log_p, valid)
+
+
+class SinkhornPotentials(torch.autograd.Function):
+    """The potentials ``u`` ``[B, M]``, ``v`` ``[B, N]`` after ``iters`` log-domain Sinkhorn
+    iterations on ``couplings`` ``[B, M, N]``, with the gradient of the unrolled iterations.
+
+    ``u_t = log_mu - LSE_j(C + v_{t-1})``, ``v_t = log_nu - LSE_i(C + u_t)``, ``u_0 = v_0 = 0``.
+
+    The forward keeps only the potentials and the log-sums of every iteration (``2 iters``
+    vectors); the backward recomputes each iteration's softmax from ``C`` and them, in the
+    order autograd's ``logsumexp`` backward would, so the gradient is the unrolled one (not an
+    implicit-function approximation), equal to autograd's up to float rounding
+    (``tests/test_icg_cross.py``). Why not let autograd unroll it: its ``logsumexp`` keeps
+    its ``[B, M, N]`` input for every half-iteration, 40 matrices at the default 20 iterations
+    (337 MB at ``B=8``, ``K=512``). On the CPU, at the default batch's size (``[4, 145, 149]``,
+    2 threads), forward + backward took 15.3 ms against 18.8 ms; inside the whole heads'
+    step the difference was within the machine's noise (0 to 5 ms of 0.16-0.20 s).
+    """
+
+    @staticmethod
+    def forward(ctx, couplings: Tensor, log_mu: Tensor, log_nu: Tensor, iters: int):
+        u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)
+        us, vs, row_lse, col_lse = [], [], [], []
+        for _ in range(iters):
+            row = torch.logsumexp(couplings + v[:, None, :], dim=2)
+            u = log_mu - row
+            col = torch.logsumexp(couplings + u[:, :, None], dim=1)
+            v = log_nu - col
+            us.append(u), vs.append(v), row_lse.append(row), col_lse.append(col)
+        ctx.iters = iters
+        if iters:
+            stacked = (torch.stack(x) for x in (us, vs, row_lse, col_lse))
+            ctx.save_for_backward(couplings, *stacked)
+        return u, v
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_u: Tensor, grad_v: Tensor):
+        if ctx.iters == 0:  # u = v = 0: constants
+            return None, None, None, None
+        couplings, us, vs, row_lse, col_lse = ctx.saved_tensors
+        grad_c = torch.zeros_like(couplings)
+        grad_mu, grad_nu = torch.zeros_like(grad_u), torch.zeros_like(grad_v)
+        du, dv = grad_u.clone(), grad_v.clone()
+        work = torch.empty_like(couplings)
+        for t in range(ctx.iters - 1, -1, -1):
+            # v_t = log_nu - LSE_i(C + u_t): the column softmax of C + u_t, weighted by dv.
+            grad_nu += dv
+            w = torch.add(couplings, us[t][:, :, None], out=work)
+            w.sub_(col_lse[t][:, None, :]).exp_().mul_(dv[:, None, :])
+            grad_c -= w
+            du -= w.sum(2)
+            # u_t = log_mu - LSE_j(C + v_{t-1}): the row softmax of C + v_{t-1}, weighted by du.
+            grad_mu += du
+            if t > 0:
+                w = torch.add(couplings, vs[t - 1][:, None, :], out=work)
+            else:
+                w = work.copy_(couplings)
+            w.sub_(row_lse[t][:, :, None]).exp_().mul_(du[:, :, None])
+            grad_c -= w
+            dv = -w.sum(1)
+            du = torch.zeros_like(du)  # u_{t-1} reaches the output only through v_{t-1}
+        return grad_c, grad_mu, grad_nu, None
 
 
 @in_float32

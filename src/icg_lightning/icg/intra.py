@@ -98,7 +98,18 @@ class IntraDecoder(nn.Module):
         self.shuffle = nn.PixelShuffle(feature_stride)
 
     def forward(self, feats: Tensor) -> Tensor:
-        """Interest logits ``[B, 1, H, W]`` from features ``[B, C, H/s, W/s]``."""
+        """Interest logits ``[B, 1, H, W]`` from features ``[B, C, H/s, W/s]``.
+
+        On the CPU the blocks run in channels_last (NHWC) whatever layout the features come in:
+        oneDNN's convolutions reorder NCHW inputs on every call, and the decoder's forward +
+        backward on both views of the default batch (2 x 4 x 128 x 32 x 64) took 42 ms NHWC
+        against 49 ms NCHW (2 threads). The values are the same up to the summation order
+        (``tests/test_icg_intra.py``). On a GPU the layout is left to ``fast.channels_last``,
+        which converts the weights as well: what is faster there depends on the precision and
+        has not been measured.
+        """
+        if feats.device.type == "cpu":
+            feats = feats.contiguous(memory_format=torch.channels_last)
         return self.shuffle(self.head(self.blocks(feats)))
 
 
