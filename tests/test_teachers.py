@@ -12,6 +12,8 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 from skimage import data
 
+from helpers import make_motorcycle_batch
+from icg_lightning.icg import ICGHeads
 from icg_lightning.teachers import (
     AlikedLightGlue,
     LocalFeatures,
@@ -245,6 +247,49 @@ def test_default_teacher_motorcycle_half_resolution(motorcycle):
     assert out["keypoints_l"][0, :, 0].max() > 600  # full-resolution coordinates
     matches, within = disparity_agreement(out, disp, tolerance=2.0)
     assert matches >= 180 and within >= 0.70, (matches, within)
+
+
+@pytest.fixture(scope="module")
+def crop_batch():
+    return make_motorcycle_batch()  # two 128x256 Motorcycle crops, the cache test's
+
+
+# Measured on the two crops, K = 512 (README, "Speed"): (resize, keypoints of the resized teacher
+# / of the full one, share of its keypoints within 1 px of a full one, interest-map IoU).
+REDUCED_TEACHER = {0.75: (0.61, 0.77, 0.35), 0.5: (0.29, 0.31, 0.12)}
+
+
+@pytest.mark.parametrize("resize", sorted(REDUCED_TEACHER))
+def test_reduced_resolution_teacher_against_the_full_one_on_crops(resize, crop_batch):
+    """What ``teacher.resize`` (the cheaper teacher an owner may choose for speed) changes in
+    the ICG targets: fewer keypoints, many off the full teacher's pixels, another interest map,
+    and the ICG losses of one fixed student."""
+    left, right = crop_batch["left"], crop_batch["right"]
+    full = AlikedLightGlue(max_keypoints=512)(left, right)
+    reduced = AlikedLightGlue(max_keypoints=512, resize=resize)(left, right)
+    kept, near, inter, union = 0, [], 0.0, 0.0
+    for side in ("l", "r"):
+        for i in range(2):
+            a = full[f"keypoints_{side}"][i][full[f"kp_mask_{side}"][i]]
+            b = reduced[f"keypoints_{side}"][i][reduced[f"kp_mask_{side}"][i]]
+            kept += len(b) / (4 * len(a))
+            near.append((torch.cdist(b, a).min(1).values <= 1.0).float().mean())
+        m_full, m_reduced = full[f"interest_{side}"] > 0, reduced[f"interest_{side}"] > 0
+        inter += float((m_full & m_reduced).sum())
+        union += float((m_full | m_reduced).sum())
+    within, iou = float(torch.stack(near).mean()), inter / union
+    torch.manual_seed(0)
+    heads = ICGHeads(feature_channels=32)
+    feats = torch.randn(2, 32, 32, 64), torch.randn(2, 32, 32, 64)
+    with torch.no_grad():
+        on_full, _ = heads(*feats, full, crop_batch)
+        on_reduced, _ = heads(*feats, reduced, crop_batch)
+    change = {k: round(float(on_reduced[k] / on_full[k] - 1), 3) for k in on_full}
+    figures = f"keypoints x{kept:.2f}, within 1 px {within:.2f}, IoU {iou:.2f}, {change}"
+    print(f"resize {resize}: {figures}")  # noqa: T201
+    expected = REDUCED_TEACHER[resize]
+    assert (kept, within, iou) == pytest.approx(expected, abs=0.05)
+    assert kept < 0.9 and iou < 0.5  # the cheaper teacher is another teacher
 
 
 def test_default_teacher_motorcycle_full_resolution(motorcycle):
