@@ -45,6 +45,10 @@ common:
   - data.root=${paths.data_dir}/synthetic_study
   - data.prepare.num_test=120
   - test_benchmarks=[motorcycle]
+  # The committed runs stepped Adam with the per-tensor loop; the default is fused since
+  # 2026-12-15 (the same step within 1e-6, tests/test_configs.py). New runs keep the loop, so
+  # that they train as the committed ones did.
+  - optim.optimizer.fused=false
 
 # arm name -> its overrides and seeds. The weights of `balanced` were fixed from the gradient
 # diagnostics before any study run (conf/icg/balanced.yaml says how).
