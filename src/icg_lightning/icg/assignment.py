@@ -160,8 +160,9 @@ class SinkhornPotentials(torch.autograd.Function):
     order autograd's ``logsumexp`` backward would, so the gradient is the unrolled one (not an
     implicit-function approximation), equal to autograd's up to float rounding
     (``tests/test_icg_cross.py``). Why not let autograd unroll it: its ``logsumexp`` keeps
-    its ``[B, M, N]`` input for every half-iteration, 40 matrices at the default 20 iterations
-    (337 MB at ``B=8``, ``K=512``). On the CPU, at the default batch's size (``[4, 145, 149]``,
+    its ``[B, M, N]`` input for every half-iteration, 40 matrices at the default 20 iterations:
+    at ``B=8``, ``K=512`` the peak memory of a forward + backward was 419 MB that way and 62 MB
+    this way (CPU resident set). On the CPU, at the default batch's size (``[4, 145, 149]``,
     2 threads), forward + backward took 15.3 ms against 18.8 ms; inside the whole heads'
     step the difference was within the machine's noise (0 to 5 ms of 0.16-0.20 s).
     """
