@@ -76,8 +76,16 @@ def test_decoder_on_the_cpu_runs_nhwc_with_the_values_of_the_nchw_pass():
         out.backward(grad_out)
         return out.detach(), x.grad, [p.grad.clone() for p in dec.parameters()], x
 
+    layouts = []
+    hook = dec.blocks[0].register_forward_pre_hook(
+        lambda module, inputs: layouts.append(
+            inputs[0].is_contiguous(memory_format=torch.channels_last)
+        )
+    )
     out, dx, grads, x = run(dec)
     ref_out, ref_dx, ref_grads, _ = run(lambda t: dec.shuffle(dec.head(dec.blocks(t))))
+    hook.remove()
+    assert layouts == [True, False]  # the blocks saw NHWC in the decoder, NCHW in the reference
     assert x.is_contiguous()  # the caller's tensor keeps its layout
     torch.testing.assert_close(out, ref_out, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(dx, ref_dx, rtol=1e-4, atol=1e-5)

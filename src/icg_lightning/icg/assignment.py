@@ -170,17 +170,16 @@ class SinkhornPotentials(torch.autograd.Function):
     @staticmethod
     def forward(ctx, couplings: Tensor, log_mu: Tensor, log_nu: Tensor, iters: int):
         u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)
-        us, vs, row_lse, col_lse = [], [], [], []
+        history: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []  # (u_t, v_t, row, col)
         for _ in range(iters):
             row = torch.logsumexp(couplings + v[:, None, :], dim=2)
             u = log_mu - row
             col = torch.logsumexp(couplings + u[:, :, None], dim=1)
             v = log_nu - col
-            us.append(u), vs.append(v), row_lse.append(row), col_lse.append(col)
+            history.append((u, v, row, col))
         ctx.iters = iters
         if iters:
-            stacked = (torch.stack(x) for x in (us, vs, row_lse, col_lse))
-            ctx.save_for_backward(couplings, *stacked)
+            ctx.save_for_backward(couplings, *(torch.stack(x) for x in zip(*history)))
         return u, v
 
     @staticmethod
