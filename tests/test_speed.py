@@ -16,7 +16,15 @@ import pytest
 import torch
 
 from helpers import compose_config
-from icg_lightning.speed import PeakMemory, markdown_block, paired_ratio, run_speed, timing_stats
+from icg_lightning.speed import (
+    HEAD_PARTS,
+    PeakMemory,
+    heads_cost,
+    markdown_block,
+    paired_ratio,
+    run_speed,
+    timing_stats,
+)
 
 TINY = [
     "models=[gwcnet_cpu]",
@@ -122,6 +130,12 @@ def test_json_record_has_every_field(speed_run):
         if parts["other"] > 0:  # else the medians of the parts overshoot the median step
             assert sum(parts.values()) == pytest.approx(train[arm]["median_s"], rel=1e-6)
     assert train["teacher_s"] == train["icg"]["parts"]["teacher"]
+    for arm in ("icg", "icg_cached"):
+        cost, parts = train["heads_cost"][arm], train[arm]["parts"]
+        assert cost["forward_s"] == pytest.approx(sum(parts[k] for k in HEAD_PARTS), rel=1e-9)
+        extra = parts["backward"] - train["none"]["parts"]["backward"]
+        assert cost["extra_backward_s"] == pytest.approx(extra, rel=1e-9)
+        assert cost["share"] == pytest.approx(cost["total_s"] / train["none"]["median_s"])
 
 
 def test_markdown_block_is_appended_and_names_the_machine(speed_run):
@@ -139,6 +153,8 @@ def test_markdown_block_is_appended_and_names_the_machine(speed_run):
     assert "Step breakdown, `gwcnet_cpu` 1x32x64" in block and "| teacher | – |" in block
     paired = record["models"]["gwcnet_cpu"]["train_step"]["paired_ratios"]["cached_over_none"]
     assert f"- cached / none, round by round: median {paired['median']:.2f} [quartiles" in block
+    cost = record["models"]["gwcnet_cpu"]["train_step"]["heads_cost"]["icg_cached"]
+    assert f"- the heads' cost in the cached step, from the parts: {cost['total_s']:.3f} s" in block
     assert "- CPU allocator: freed memory kept for reuse (`keep_freed_memory`)" in block
     assert block.strip() in stdout  # the command prints the same block
 
@@ -169,6 +185,30 @@ def test_unknown_model_and_precision_are_named(tmp_path):
     cfg = compose_config("speed", ["precision=fp16"], tmp_path)
     with pytest.raises(ValueError, match="precision must be one of"):
         run_speed(cfg)
+
+
+def test_heads_cost_by_hand():
+    none = {"median_s": 1.0, "parts": {"network forward": 0.4, "backward": 0.6, "optimizer": 0.003}}
+    arm = {
+        "median_s": 1.2,
+        "parts": {
+            "network forward": 0.41,
+            "backward": 0.68,
+            "optimizer": 0.005,
+            "intra decoder": 0.02,
+            "cross decoder": 0.04,
+            "GT matches": 0.002,
+            "ICG targets, losses, statistics": 0.008,
+            "teacher": 0.4,  # not the heads'
+        },
+    }
+    cost = heads_cost(arm, none)
+    assert cost["forward_s"] == pytest.approx(0.07)
+    assert cost["extra_backward_s"] == pytest.approx(0.08)
+    assert cost["extra_optimizer_s"] == pytest.approx(0.002)
+    assert cost["total_s"] == pytest.approx(0.152) and cost["share"] == pytest.approx(0.152)
+    del arm["parts"]["intra decoder"]  # icg.lambda_intra=0: no intra part
+    assert heads_cost(arm, none)["forward_s"] == pytest.approx(0.05)
 
 
 def test_paired_ratio_is_taken_round_by_round():

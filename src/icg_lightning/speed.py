@@ -59,9 +59,11 @@ from icg_lightning.utils import (
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "HEAD_PARTS",
     "PartTimes",
     "PeakMemory",
     "machine_info",
+    "heads_cost",
     "markdown_block",
     "run_speed",
     "timing_stats",
@@ -377,6 +379,31 @@ def _time_arms(
     return results
 
 
+# The parts of an ICG arm that the heads add (``_wrap_parts``), timed inside their forward.
+HEAD_PARTS = ("intra decoder", "cross decoder", "GT matches", "ICG targets, losses, statistics")
+
+
+def heads_cost(arm: dict[str, Any], baseline: dict[str, Any]) -> dict[str, float]:
+    """What the ICG heads add to a step, read from the parts of ``arm`` and of the ``icg=none``
+    ``baseline`` timed beside it: the heads' forward parts (:data:`HEAD_PARTS`), plus the
+    backward and optimizer time ``arm`` needs on top of the baseline's.
+
+    Less noisy than the ratio of whole steps on a busy machine: the network's forward, the same
+    work in both arms, drops out. Returns ``forward_s``, ``extra_backward_s``,
+    ``extra_optimizer_s``, their sum ``total_s`` and ``share`` = ``total_s`` / the baseline's
+    median step.
+    """
+    parts, base = arm["parts"], baseline["parts"]
+    cost = {
+        "forward_s": sum(parts.get(k, 0.0) for k in HEAD_PARTS),
+        "extra_backward_s": parts["backward"] - base["backward"],
+        "extra_optimizer_s": parts["optimizer"] - base["optimizer"],
+    }
+    cost["total_s"] = sum(cost.values())
+    cost["share"] = cost["total_s"] / baseline["median_s"]
+    return cost
+
+
 def _train_batch(cfg: DictConfig, net: nn.Module, device: torch.device) -> dict:
     """The step's batch: random images (``train_inputs: random``) or the first training batch
     of the embedded synthetic set (``synthetic``: its 128x256 crops, ``train_batch`` of them)."""
@@ -402,7 +429,8 @@ def _train(net: nn.Module, cfg: DictConfig, device: torch.device) -> dict[str, A
     (``icg_cached``), timed in turn (:func:`_time_arms`); the ratios of the medians
     ``icg_over_none`` and ``cached_over_none`` (and the same ratios round by round,
     ``paired_ratios``: :func:`paired_ratio`), the teacher's median time inside the ICG step
-    ``teacher_s`` and its share ``teacher_share``. ``cache_transform_s``: the time the loader's
+    ``teacher_s`` and its share ``teacher_share``, the heads' cost read from the parts
+    (``heads_cost``: :func:`heads_cost`) of both ICG arms. ``cache_transform_s``: the time the loader's
     workers spend per batch bringing the cached outputs to the samples
     (:func:`~icg_lightning.teacher_cache.sample_teacher_output`), which is not in the cached
     step."""
@@ -432,6 +460,9 @@ def _train(net: nn.Module, cfg: DictConfig, device: torch.device) -> dict[str, A
     result["paired_ratios"] = {
         "icg_over_none": paired_ratio(result["icg"], result["none"]),
         "cached_over_none": paired_ratio(result["icg_cached"], result["none"]),
+    }
+    result["heads_cost"] = {
+        arm: heads_cost(result[arm], result["none"]) for arm in ("icg", "icg_cached")
     }
     result["teacher_s"] = teacher_s
     result["teacher_share"] = teacher_s / result["icg"]["median_s"]
@@ -663,6 +694,16 @@ def markdown_block(record: dict[str, Any]) -> str:
                     lines.append(
                         f"- {label} / none, round by round: median {r['median']:.2f} "
                         f"[quartiles {r['q1']:.2f}-{r['q3']:.2f}]"
+                    )
+            if "heads_cost" in t:
+                for key, label in (("icg", "ICG"), ("icg_cached", "cached")):
+                    c = t["heads_cost"][key]
+                    lines.append(
+                        f"- the heads' cost in the {label} step, from the parts: "
+                        f"{c['total_s']:.3f} s = +{100 * c['share']:.1f} % of the `icg=none` step "
+                        f"(forward {c['forward_s']:.3f} s, extra backward "
+                        f"{c['extra_backward_s']:.3f} s, extra optimizer "
+                        f"{c['extra_optimizer_s']:.3f} s)"
                     )
             if "cache_transform_s" in t:
                 lines.append(
