@@ -21,9 +21,11 @@ a GPU (``python -m icg_lightning.speed device=cuda`` does).
 
 from __future__ import annotations
 
+import functools
 import shutil
 
 import hydra
+import lightning.pytorch as pl
 import pytest
 import torch
 from hydra.utils import instantiate
@@ -189,10 +191,13 @@ def test_heads_losses_are_float32_under_bf16(tmp_path, data_dir, crops):
 
 
 def test_fast_dev_run_with_bf16_and_channels_last(tmp_path, data_dir):
-    """Lightning's own flag end to end: one training, one validation and one test batch."""
+    """Lightning's own flag end to end: one training, one validation and one test batch, with
+    gradient clipping (which Lightning refuses for a fused optimizer under mixed precision: the
+    default's fused Adam must then run unfused)."""
     overrides = [
         "debug=fdr",
         "trainer.precision=bf16-mixed",
+        "optim.gradient_clip_val=1.0",
         "fast.channels_last=true",
         "teacher.max_keypoints=32",
         *TINY_SYNTHETIC,
@@ -201,3 +206,19 @@ def test_fast_dev_run_with_bf16_and_channels_last(tmp_path, data_dir):
     for name in ("total", "disp", "intra", "cross_soft", "cross_hard"):
         assert torch.isfinite(torch.tensor(metrics[f"train/loss_{name}"])), name
     assert metrics["test"]["data"]["test/epe"] > 0
+
+
+@pytest.mark.parametrize(
+    ("precision", "clip", "fused"),
+    [("bf16-mixed", 1.0, False), ("bf16-mixed", None, True), ("32-true", 1.0, True)],
+)
+def test_fused_optimizer_runs_unfused_only_when_clipped_under_mixed_precision(
+    precision, clip, fused
+):
+    module = StereoLitModule(
+        torch.nn.Linear(2, 2), optimizer=functools.partial(torch.optim.Adam, lr=1e-3, fused=True)
+    )
+    module.trainer = pl.Trainer(
+        accelerator="cpu", precision=precision, gradient_clip_val=clip, logger=False
+    )
+    assert module.configure_optimizers().defaults["fused"] is fused

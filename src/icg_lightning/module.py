@@ -411,7 +411,13 @@ class StereoLitModule(pl.LightningModule):
         if self.optimizer_factory is None:
             raise ValueError("no optimizer configured (cfg.optim.optimizer)")
         # The teacher is not registered, so parameters() is the network plus the ICG heads.
-        optimizer = self.optimizer_factory(params=[p for p in self.parameters() if p.requires_grad])
+        params = [p for p in self.parameters() if p.requires_grad]
+        optimizer = self.optimizer_factory(params=params)
+        if optimizer.defaults.get("fused") and self._clips_under_mixed_precision():
+            # Lightning refuses to clip the gradients of a fused optimizer under 16-/bf16-mixed
+            # (such an optimizer would unscale them itself): the per-tensor loop, same values.
+            log.info("gradient clipping under mixed precision: the optimizer runs unfused")
+            optimizer = self.optimizer_factory(params=params, fused=False)
         lr = optimizer.param_groups[0]["lr"]
         if not lr > 0:
             raise ValueError(f"the learning rate must be > 0, got {lr} (optim.lr)")
@@ -443,6 +449,13 @@ class StereoLitModule(pl.LightningModule):
             "optimizer": optimizer,
             "lr_scheduler": {"scheduler": scheduler, "interval": self.scheduler_interval},
         }
+
+    def _clips_under_mixed_precision(self) -> bool:
+        """Whether the attached trainer clips gradients with a mixed-precision plugin."""
+        trainer = self._trainer
+        if trainer is None or not trainer.gradient_clip_val:
+            return False
+        return "mixed" in str(trainer.precision)
 
     # ------------------------------------------------------------------ checkpoints & logging
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
