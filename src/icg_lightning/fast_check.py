@@ -31,7 +31,6 @@ from __future__ import annotations
 import copy
 import datetime
 import functools
-import json
 import logging
 import sys
 import time
@@ -49,10 +48,11 @@ from omegaconf import DictConfig, OmegaConf
 from skimage import data as skdata
 from torch import Tensor
 
+from icg_lightning import provenance
 from icg_lightning.checkpoints import load_checkpoint, network_state_dict
 from icg_lightning.module import StereoLitModule
 from icg_lightning.provenance import git_revision
-from icg_lightning.speed import CONF_DIR, machine_info
+from icg_lightning.speed import machine_info, model_config_path
 from icg_lightning.train import channels_last_, compile_network
 from icg_lightning.utils import entry_point, tune_cpu
 
@@ -130,10 +130,7 @@ def _bf16_context(device: torch.device) -> AbstractContextManager:
 
 
 def _network(name: str, cfg: DictConfig, device: torch.device) -> torch.nn.Module:
-    path = CONF_DIR / "model" / f"{name}.yaml"
-    if not path.is_file():
-        options = sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml"))
-        raise ValueError(f"unknown model {name!r}: choose from {options}")
+    path = model_config_path(name)
     torch.manual_seed(int(cfg.seed))
     net = hydra.utils.instantiate(OmegaConf.load(path))
     if cfg.get("checkpoint"):
@@ -260,14 +257,9 @@ the plain float32 path on fixed Motorcycle crops, and the ICG losses under bf16-
 
 def write_record(record: dict[str, Any], out_dir: str | Path, results_md: str | None) -> None:
     """``fast_check.json`` in ``out_dir``; the Markdown block appended to ``results_md``."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "fast_check.json").write_text(json.dumps(record, indent=2))
-    if results_md:
-        path = Path(results_md)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        text = path.read_text() if path.is_file() else _MD_HEADER
-        path.write_text(text.rstrip("\n") + "\n\n" + markdown_block(record))
+    provenance.write_record(
+        record, Path(out_dir) / "fast_check.json", results_md, _MD_HEADER, markdown_block(record)
+    )
 
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="fast_check")

@@ -81,3 +81,26 @@ def _resolved(node: Any) -> Any:
     if isinstance(node, ListConfig):
         return [_resolved(v) for v in node]
     return node
+
+
+def write_record(
+    record: dict[str, Any],
+    json_path: str | Path,
+    results_md: str | Path | None,
+    header: str,
+    block: str,
+) -> None:
+    """A command's record: ``record`` as JSON at ``json_path``, and ``block`` (its Markdown)
+    appended to ``results_md`` (if any), which starts with ``header`` when it is new.
+
+    The one writer of the measuring commands (``speed``, ``fast_check``): their results files
+    are logs that grow by one block per run.
+    """
+    json_path = Path(json_path)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(record, indent=2))
+    if results_md:
+        path = Path(results_md)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        text = path.read_text() if path.is_file() else header
+        path.write_text(text.rstrip("\n") + "\n\n" + block)

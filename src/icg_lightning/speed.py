@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import ctypes
 import datetime
-import json
 import logging
 import os
 import platform
@@ -44,6 +43,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
+from icg_lightning import provenance
 from icg_lightning.data.geometry import geometry_of
 from icg_lightning.module import StereoLitModule
 from icg_lightning.provenance import git_revision
@@ -65,6 +65,7 @@ __all__ = [
     "machine_info",
     "heads_cost",
     "markdown_block",
+    "model_config_path",
     "run_speed",
     "timing_stats",
     "write_record",
@@ -518,6 +519,15 @@ def _short(node: DictConfig | None) -> dict[str, Any] | None:
     return {"target": node._target_, **keep}
 
 
+def model_config_path(name: str) -> Path:
+    """``conf/model/<name>.yaml``; an unknown name is refused with the options."""
+    path = CONF_DIR / "model" / f"{name}.yaml"
+    if not path.is_file():
+        options = sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml"))
+        raise ValueError(f"unknown model {name!r}: choose from {options}")
+    return path
+
+
 def run_speed(cfg: DictConfig, command: str | None = None) -> dict[str, Any]:
     """Measure every model of ``cfg.models``; the record that ``speed.json`` holds.
 
@@ -564,10 +574,7 @@ def run_speed(cfg: DictConfig, command: str | None = None) -> dict[str, Any]:
         "models": {},
     }
     for name in cfg.models:
-        path = CONF_DIR / "model" / f"{name}.yaml"
-        if not path.is_file():
-            options = sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml"))
-            raise ValueError(f"unknown model {name!r}: choose from {options}")
+        path = model_config_path(name)
         log.info("model %s", name)
         torch.manual_seed(0)
         model_cfg = OmegaConf.load(path)
@@ -729,14 +736,9 @@ def write_record(
     record: dict[str, Any], out_dir: str | Path, results_md: str | Path | None
 ) -> None:
     """``speed.json`` in ``out_dir``; the Markdown block appended to ``results_md`` (if any)."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "speed.json").write_text(json.dumps(record, indent=2))
-    if results_md:
-        path = Path(results_md)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        text = path.read_text() if path.is_file() else _MD_HEADER
-        path.write_text(text.rstrip("\n") + "\n\n" + markdown_block(record))
+    provenance.write_record(
+        record, Path(out_dir) / "speed.json", results_md, _MD_HEADER, markdown_block(record)
+    )
 
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="speed")

@@ -189,18 +189,24 @@ class SinkhornPotentials(torch.autograd.Function):
             return None, None, None, None
         couplings, us, vs, row_lse, col_lse = ctx.saved_tensors
         grad_c = torch.zeros_like(couplings)
-        grad_mu, grad_nu = torch.zeros_like(grad_u), torch.zeros_like(grad_v)
+        # The marginals are constants in the heads (they depend on the masks only): their
+        # gradients are summed only when asked for (gradcheck asks).
+        need_mu, need_nu = ctx.needs_input_grad[1], ctx.needs_input_grad[2]
+        grad_mu = torch.zeros_like(grad_u) if need_mu else None
+        grad_nu = torch.zeros_like(grad_v) if need_nu else None
         du, dv = grad_u.clone(), grad_v.clone()
         work = torch.empty_like(couplings)
         for t in range(ctx.iters - 1, -1, -1):
             # v_t = log_nu - LSE_i(C + u_t): the column softmax of C + u_t, weighted by dv.
-            grad_nu += dv
+            if need_nu:
+                grad_nu += dv
             w = torch.add(couplings, us[t][:, :, None], out=work)
             w.sub_(col_lse[t][:, None, :]).exp_().mul_(dv[:, None, :])
             grad_c -= w
             du -= w.sum(2)
             # u_t = log_mu - LSE_j(C + v_{t-1}): the row softmax of C + v_{t-1}, weighted by du.
-            grad_mu += du
+            if need_mu:
+                grad_mu += du
             if t > 0:
                 w = torch.add(couplings, vs[t - 1][:, None, :], out=work)
             else:
