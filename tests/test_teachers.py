@@ -26,6 +26,7 @@ from icg_lightning.teachers import (
     rename_lightglue_keys,
     teacher_size,
 )
+from icg_lightning.teachers.aliked_dense import aliked_dense_maps, centred_padding
 from icg_lightning.teachers.superglue import log_optimal_transport
 from icg_lightning.teachers.superpoint import superpoint_nms
 
@@ -234,6 +235,44 @@ def test_default_teacher_batch_with_blank_image(aliked, motorcycle):
         assert row_sums.min() > 0 and col_sums.min() > 0
     row_sums = out["assignment"][0, :-1][out["kp_mask_l"][0]].sum(1)
     assert row_sums.mean() > 0.85  # confident rows are near 1 (measured 0.95 on the full pair)
+
+
+def test_aliked_centred_padding_by_hand():
+    assert centred_padding(128, 256) == [0, 0, 0, 0]
+    assert centred_padding(100, 150) == [5, 5, 14, 14]  # to 128x160
+    assert centred_padding(101, 33) == [15, 16, 13, 14]  # odd remainders: one more right/bottom
+
+
+@pytest.mark.parametrize("size", [(128, 256), (101, 150)])
+def test_aliked_detect_equals_kornias_forward(aliked, motorcycle, size):
+    """``AlikedLightGlue.detect`` (dense maps of ``aliked_dense``) against kornia's own
+    ``ALIKED.forward`` and ``extract_dense_map``: the same keypoints, scores and descriptors up
+    to rounding, on Motorcycle crops whose size is a multiple of 32 and one that is not (padded
+    and cropped back), with a blank image in the batch."""
+    left, right, _ = motorcycle
+    h, w = size
+    images = torch.cat(
+        [left[..., 100 : 100 + h, 200 : 200 + w], right[..., 150 : 150 + h, 300 : 300 + w]]
+    )
+    images = torch.cat([images, torch.full_like(images[:1], 0.5)])
+    detector = aliked.detector
+    with torch.no_grad():
+        ours = aliked.detect(images)
+        theirs = detector(images)
+        features, scores = aliked_dense_maps(detector, images)
+        their_features, their_scores = detector.extract_dense_map(images, channels_last=True)
+    assert features.shape == (3, 128, h, w) and scores.shape == (3, 1, h, w)
+    torch.testing.assert_close(scores, their_scores, atol=1e-5, rtol=0)
+    torch.testing.assert_close(features, their_features, atol=1e-5, rtol=0)
+    assert features.stride(1) == 1  # CPU: channels-last, each pixel's 128 values contiguous
+    counts = []
+    for a, b in zip(ours, theirs):
+        assert a.keypoints.shape == b.keypoints.shape
+        torch.testing.assert_close(a.keypoints, b.keypoints, atol=1e-4, rtol=0)
+        torch.testing.assert_close(a.scores, b.keypoint_scores, atol=1e-5, rtol=0)
+        torch.testing.assert_close(a.descriptors, b.descriptors, atol=1e-4, rtol=0)
+        counts.append(len(a.keypoints))
+    assert counts[0] > 50 and counts[1] > 50 and counts[2] < 20, counts  # texture, blank
 
 
 def test_default_teacher_motorcycle_half_resolution(motorcycle):

@@ -27,6 +27,7 @@ from kornia.feature import ALIKED, DISK, LightGlue
 from kornia.feature.disk.detector import heatmap_to_keypoints
 from torch import Tensor
 
+from .aliked_dense import aliked_dense_maps
 from .base import LocalFeatures, Teacher
 from .superpoint import SuperPoint
 from .weights import (
@@ -125,14 +126,6 @@ class AlikedLightGlue(LightGlueTeacher):
         )
         self.freeze()
 
-        # kornia's ALIKED does not return its score map: a hook on its keypoint detector (DKD)
-        # records the map DKD receives, which is what NMS runs on.
-        self._score_maps: list[Tensor] = []
-        self.detector.dkd.register_forward_hook(self._record_score_map)
-
-    def _record_score_map(self, module, inputs, output) -> None:
-        self._score_maps.append(inputs[0].detach())
-
     def interest_maps(self, score_map: Tensor) -> Tensor:
         """ALIKED's pre-NMS interest maps ``[N,h,w]`` bool from its score map ``[N,1,h,w]``.
 
@@ -149,12 +142,23 @@ class AlikedLightGlue(LightGlueTeacher):
         return (scores > self.detection_threshold) & inner
 
     def detect(self, images: Tensor) -> list[LocalFeatures]:
-        self._score_maps.clear()
-        feats = self.detector(images)
-        interest = self.interest_maps(self._score_maps.pop())
+        """kornia's ``ALIKED.forward``, step by step, with the dense maps of ``aliked_dense``.
+
+        The steps are ALIKED's: dense maps, DKD (NMS, sub-pixel refinement, threshold, top-K),
+        the SDDH descriptor head at the keypoints, keypoints from [-1, 1] to pixels. Doing them
+        here keeps the score map for the interest map, and computes the dense maps with less
+        memory traffic (``aliked_dense_maps``: same values up to rounding, 0.22-0.25 s instead
+        of 0.31-0.33 s for 8 views of 128x256 on 2 CPU threads).
+        """
+        height, width = images.shape[-2:]
+        feature_map, score_map = aliked_dense_maps(self.detector, images)
+        keypoints, scores, _ = self.detector.dkd(score_map)
+        descriptors, _ = self.detector.desc_head(feature_map, keypoints)
+        to_pixels = images.new_tensor([width - 1, height - 1]) / 2.0
+        interest = self.interest_maps(score_map)
         return [
-            LocalFeatures(f.keypoints, f.keypoint_scores, f.descriptors, m)
-            for f, m in zip(feats, interest)
+            LocalFeatures(to_pixels * (k + 1.0), s, d, m)
+            for k, s, d, m in zip(keypoints, scores, descriptors, interest)
         ]
 
 

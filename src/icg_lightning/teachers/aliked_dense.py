@@ -1,0 +1,99 @@
+"""ALIKED's dense maps computed with less memory traffic, equal to kornia's up to rounding.
+
+kornia's ``ALIKED.extract_dense_map`` builds the full-resolution 128-channel map
+``x1234 = cat(y1, up2(y2), up8(y3), up32(y4))`` (each ``y`` 32 channels), runs the score head
+on it and normalises it per pixel. At a training batch (8 views of 128x256) that map is 134 MB,
+and the passes over it (upsampling, concatenation, a 1x1 convolution, a layout copy, a norm and a
+division) cost more than the backbone's convolutions: 0.30 s of the teacher's ~0.4 s on 2 CPU
+threads. Two exact rewrites remove most of them:
+
+1. **The score head's first layer is a 1x1 convolution, and it commutes with the bilinear
+   upsampling.** Both are linear (and bilinear weights sum to 1, so a bias would pass through), so
+   ``W @ cat(y1, up(y2), ...) = W1 y1 + up(W2 y2) + up(W3 y3) + up(W4 y4)``: the coarse
+   maps are projected to the head's 8 channels *before* they are upsampled, and the 128-channel
+   map is never read by a convolution.
+2. **On the CPU the feature map is assembled channels-last and normalised in place** over its
+   contiguous channel axis (kornia's CPU path normalises an NHWC copy of the NCHW map); on other
+   devices it is the NCHW concatenation normalised over dim 1, as kornia does there (its
+   docstring: NHWC is slower on CUDA).
+
+Measured on 2 CPU threads, 8 views of 128x256 (medians of 9 calls, side by side): kornia's
+``extract_dense_map(channels_last=True)`` 0.31-0.33 s, this 0.22-0.25 s. The outputs differ by
+rounding only (score map within 1e-6, features within 1e-6; ``tests/test_teachers.py`` checks the
+keypoints, scores and descriptors against kornia's ``ALIKED.forward``).
+
+The module reads the layers of a kornia ``ALIKED`` by their checkpoint names (``block1`` ...
+``block4``, ``conv1`` ... ``conv4``, ``score_head``), the names its state dict is loaded by; the
+pooling, the activation (SELU), the padding to multiples of 32 (replicate, centred) and the
+upsampling (bilinear, ``align_corners=True``) are ALIKED's, restated here.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+# ALIKED pads its input to a multiple of the backbone's total stride.
+ALIKED_STRIDE = 32
+
+
+def centred_padding(height: int, width: int, multiple: int = ALIKED_STRIDE) -> list[int]:
+    """``F.pad`` widths ``[left, right, top, bottom]`` that bring a size to multiples of
+    ``multiple``, split around the centre (the odd pixel on the right / bottom)."""
+    pad_h = -height % multiple
+    pad_w = -width % multiple
+    return [pad_w // 2, pad_w - pad_w // 2, pad_h // 2, pad_h - pad_h // 2]
+
+
+def aliked_dense_maps(detector: nn.Module, images: Tensor) -> tuple[Tensor, Tensor]:
+    """ALIKED's L2-normalised feature map and score map, as ``extract_dense_map`` returns them.
+
+    Args:
+        detector: a kornia ``ALIKED`` (any of its configurations: the channel split of the score
+            head's first layer is read from ``conv1`` ... ``conv4``).
+        images: ``[B,3,H,W]`` float in [0, 1].
+
+    Returns:
+        ``feature_map`` ``[B,dim,H,W]`` (channels-last strides on the CPU) and ``score_map``
+        ``[B,1,H,W]`` in (0, 1).
+    """
+    height, width = images.shape[-2:]
+    pad = centred_padding(height, width)
+    x = F.pad(images, pad, mode="replicate")
+    padded_size = x.shape[-2:]
+
+    x1 = detector.block1(x)
+    x2 = detector.block2(F.avg_pool2d(x1, 2))
+    x3 = detector.block3(F.avg_pool2d(x2, 4))
+    x4 = detector.block4(F.avg_pool2d(x3, 4))
+    projections = (detector.conv1, detector.conv2, detector.conv3, detector.conv4)
+    ys = [torch.selu(conv(xi)) for conv, xi in zip(projections, (x1, x2, x3, x4))]
+
+    def upsample(y: Tensor) -> Tensor:
+        if y.shape[-2:] == padded_size:
+            return y
+        return F.interpolate(y, size=padded_size, mode="bilinear", align_corners=True)
+
+    # (1) the first 1x1 layer of the score head, applied per branch before the upsampling
+    first, *rest = detector.score_head
+    weights = first.weight.split([y.shape[1] for y in ys], dim=1)
+    logits = sum(upsample(F.conv2d(y, w)) for y, w in zip(ys, weights))
+    if first.bias is not None:  # ALIKED's has none; a bias would pass through the upsampling
+        logits = logits + first.bias.view(-1, 1, 1)
+    for layer in rest:
+        logits = layer(logits)
+    score_map = torch.sigmoid(logits)
+
+    # (2) the feature map: channels-last on the CPU, normalised in place over the channels
+    if images.device.type == "cpu":
+        ys = [y.contiguous(memory_format=torch.channels_last) for y in ys]
+        features = torch.cat([upsample(y) for y in ys], dim=1)
+        pixels = features.permute(0, 2, 3, 1)  # a view: [B,H,W,C], C contiguous
+        norm = torch.linalg.vector_norm(pixels, dim=-1, keepdim=True).clamp_min_(1e-12)
+        pixels.div_(norm)
+    else:
+        features = F.normalize(torch.cat([upsample(y) for y in ys], dim=1), p=2.0, dim=1)
+
+    crop = (..., slice(pad[2], padded_size[0] - pad[3]), slice(pad[0], padded_size[1] - pad[1]))
+    return features[crop], score_map[crop]
