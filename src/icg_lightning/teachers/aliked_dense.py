@@ -3,9 +3,8 @@
 kornia's ``ALIKED.extract_dense_map`` builds the full-resolution 128-channel map
 ``x1234 = cat(y1, up2(y2), up8(y3), up32(y4))`` (each ``y`` 32 channels), runs the score head
 on it and normalises it per pixel. At a training batch (8 views of 128x256) that map is 134 MB,
-and the passes over it (upsampling, concatenation, a 1x1 convolution, a layout copy, a norm and a
-division) cost more than the backbone's convolutions: 0.30 s of the teacher's ~0.4 s on 2 CPU
-threads. Two exact rewrites remove most of them:
+and it is read and written several times: upsampling, concatenation, a 1x1 convolution, a layout
+copy, a norm and a division. Two exact rewrites remove most of those passes:
 
 1. **The score head's first layer is a 1x1 convolution, and it commutes with the bilinear
    upsampling.** Both are linear (and bilinear weights sum to 1, so a bias would pass through), so
@@ -17,10 +16,16 @@ threads. Two exact rewrites remove most of them:
    devices it is the NCHW concatenation normalised over dim 1, as kornia does there (its
    docstring: NHWC is slower on CUDA).
 
-Measured on 2 CPU threads, 8 views of 128x256 (medians of 9 calls, side by side): kornia's
-``extract_dense_map(channels_last=True)`` 0.31-0.33 s, this 0.22-0.25 s. The outputs differ by
-rounding only (score map within 1e-6, features within 1e-6; ``tests/test_teachers.py`` checks the
-keypoints, scores and descriptors against kornia's ``ALIKED.forward``).
+Measured on 2 CPU threads, 8 views of 128x256 (the bench's synthetic batch), the two in turn in
+one process, medians of 12 calls, with the entry points' allocator setting
+(``utils.keep_freed_memory``): kornia's ``extract_dense_map(channels_last=True)`` 0.165 s, this
+0.137 s; the whole teacher (detection, interest maps, LightGlue on 4 pairs) 0.371 -> 0.346 s.
+Without that setting, where every large tensor is a fresh ``mmap``, the gap is wider (kornia's
+``ALIKED.forward`` 0.351 s against ``AlikedLightGlue.detect`` 0.262 s). The outputs differ by
+rounding only: score map and features within 1e-6; on that batch the keypoint masks and interest
+maps are identical, keypoints within 2e-5 px and the assignment within 1e-4
+(``tests/test_teachers.py`` checks keypoints, scores and descriptors against kornia's
+``ALIKED.forward``).
 
 The module reads the layers of a kornia ``ALIKED`` by their checkpoint names (``block1`` ...
 ``block4``, ``conv1`` ... ``conv4``, ``score_head``), the names its state dict is loaded by; the

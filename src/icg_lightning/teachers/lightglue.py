@@ -147,8 +147,8 @@ class AlikedLightGlue(LightGlueTeacher):
         The steps are ALIKED's: dense maps, DKD (NMS, sub-pixel refinement, threshold, top-K),
         the SDDH descriptor head at the keypoints, keypoints from [-1, 1] to pixels. Doing them
         here keeps the score map for the interest map, and computes the dense maps with less
-        memory traffic (``aliked_dense_maps``: same values up to rounding, 0.22-0.25 s instead
-        of 0.31-0.33 s for 8 views of 128x256 on 2 CPU threads).
+        memory traffic (``aliked_dense_maps``: the same values up to rounding; 0.164 s against
+        kornia's forward 0.191 s for 8 views of 128x256 on 2 CPU threads).
         """
         height, width = images.shape[-2:]
         feature_map, score_map = aliked_dense_maps(self.detector, images)
