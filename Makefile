@@ -7,7 +7,7 @@ TORCH  ?= torch==2.13.0
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: install train test test-full lint format speed clean
+.PHONY: install train test test-full lint format bench speed clean
 
 install: $(STAMP)
 
@@ -38,8 +38,10 @@ format: $(STAMP)
 	$(PY) -m ruff format src tests experiments
 	$(PY) -m ruff check --fix src tests experiments
 
-speed: $(STAMP)
-	$(PY) -m icg_lightning.speed $(ARGS)
+bench: $(STAMP)
+	$(PY) -m icg_lightning.bench $(ARGS)
+
+speed: bench # the bench's module is icg_lightning.speed
 
 clean:
 	rm -rf logs outputs multirun .pytest_cache

@@ -1,4 +1,4 @@
-# Speed and memory record: python -m icg_lightning.speed [models=[gwcnet_g] sizes=[[256,512]] ...]
+# The bench, speed and memory: python -m icg_lightning.bench (= icg_lightning.speed) [models=[gwcnet_g] sizes=[[256,512]] ...]
 # For each model: the forward pass at each size, one training step with icg=none and with the
 # chosen icg + teacher (their ratio, and the teacher's time inside the ICG step), each with its
 # peak memory. One record goes to speed.json in the run folder and, as a Markdown block naming
@@ -32,5 +32,5 @@ fast: # as in conf/train.yaml (icg_lightning.train.apply_fast_paths)
   compile: false
 flush_denormals: true # false shows what denormal floats cost on the CPU (see utils.flush_denormals)
 keep_freed_memory: true # false shows what glibc's returning freed memory costs (utils.keep_freed_memory)
-results_md: ${paths.root_dir}/experiments/results/speed.md # null: only speed.json
+results_md: ${paths.root_dir}/experiments/results/bench.md # null: only speed.json
 note: null # a line for the Markdown block (e.g. what else ran on the machine meanwhile)

@@ -43,14 +43,14 @@ TIMING_KEYS = {"median_s", "min_s", "max_s", "q1_s", "q3_s", "first_s", "repeats
 def speed_run(tmp_path_factory) -> tuple[dict, str, str]:
     """One run of the command; ``results_md`` already holds an earlier block."""
     root = tmp_path_factory.mktemp("speed")
-    md = root / "experiments" / "results" / "speed.md"
+    md = root / "experiments" / "results" / "bench.md"
     md.parent.mkdir(parents=True)
     md.write_text("# Speed records\n\n## an earlier block\n")
     run_dir = root / "run"
     command = [
         sys.executable,
         "-m",
-        "icg_lightning.speed",
+        "icg_lightning.bench",  # the issue's name; the module is icg_lightning.speed
         *TINY,
         f"paths.root_dir={root}",
         f"hydra.run.dir={run_dir}",

@@ -12,7 +12,7 @@
 #      training step with icg=none, with ICG + teacher and with the teacher cached (2x256x512);
 #   4. Lightning end to end on the GPU: fast_dev_run of GwcNet-gc in bf16, icg=none and icg=full.
 # Everything lands in $OUT (at most 8 files come back): versions.txt, fast_check.md/.json,
-# speed.md, speed_fp32.json, speed_bf16.json and log.txt.
+# bench.md, speed_fp32.json, speed_bf16.json and log.txt.
 # On this machine: DEVICE=cpu MODELS=gwcnet_cpu SKIP_INSTALL=1 bash experiments/gpu/check.sh
 # runs the same steps on the CPU networks (a dry run of the script itself).
 set -uo pipefail
@@ -63,8 +63,8 @@ for name in fp32 bf16; do
   if [ $name = fp32 ]; then fast="precision=32-true"; else fast="precision=bf16-mixed fast.channels_last=true"; fi
   # shellcheck disable=SC2086 # $fast holds two overrides
   # shellcheck disable=SC2086 # $BENCH holds several overrides
-  timeout 150 "$PYTHON" -m icg_lightning.speed device="$DEVICE" models="[$MODELS]" $fast $BENCH \
-    results_md="$OUT/speed.md" hydra.run.dir="$RUNS/speed_$name"
+  timeout 150 "$PYTHON" -m icg_lightning.bench device="$DEVICE" models="[$MODELS]" $fast $BENCH \
+    results_md="$OUT/bench.md" hydra.run.dir="$RUNS/speed_$name"
   cp "$RUNS/speed_$name/speed.json" "$OUT/speed_$name.json" 2>/dev/null
 done
 

@@ -1,4 +1,8 @@
-"""Speed and memory of the networks, of a training step with and without ICG, and of the teacher.
+"""The bench: speed and memory of the networks, of a training step with and without ICG, and of
+the teacher.
+
+``python -m icg_lightning.bench`` (``make bench``) runs this module's ``main``; the module keeps
+the name ``speed`` (``python -m icg_lightning.speed`` is the same command).
 
     python -m icg_lightning.speed                                  # gwcnet_cpu and igev_cpu
     python -m icg_lightning.speed models=[gwcnet_g,igev_stereo] sizes=[[256,512]]
@@ -17,7 +21,7 @@ is measured around the same calls (:class:`PeakMemory`). The fast paths are thos
 (:func:`icg_lightning.train.apply_fast_paths`) plus ``precision`` (Lightning's spelling).
 
 Everything goes into one record: ``speed.json`` in the run folder, and a Markdown block
-appended to ``results_md`` (``experiments/results/speed.md``) naming the machine. Inputs are
+appended to ``results_md`` (``experiments/results/bench.md``) naming the machine. Inputs are
 random images with a random disparity map: timings do not depend on content, except the
 teacher's (it finds ``max_keypoints`` points on random texture, a worst case).
 """
@@ -721,7 +725,7 @@ def markdown_block(record: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-_MD_HEADER = """# Speed records (`python -m icg_lightning.speed`, `make speed`)
+_MD_HEADER = """# Bench records (`python -m icg_lightning.bench`, `make bench`)
 
 One block per run, newest last, each naming its machine. Every figure of a block is also in that
 run's `speed.json`. Forward inputs are random images; the training step's are random images (the

@@ -80,7 +80,7 @@ def keep_freed_memory() -> bool:
     touches fresh pages: a training step of the embedded default (gwcnet_cpu, 4x128x256)
     took about 135,000 minor page faults, an ICG step with the teacher 300,000. With ``mmap``
     off (``M_MMAP_MAX`` 0) and a trim threshold of 2 GiB, freed memory stays in the heap and
-    a step takes none. Measured side by side on 2 cores (``experiments/results/speed.md``,
+    a step takes none. Measured side by side on 2 cores (``experiments/results/bench.md``,
     2026-12-15): the ``icg=none`` step 1.12-1.25 s -> 0.99-1.01 s, the teacher 0.55 s ->
     0.37-0.40 s; the process's peak RSS 1.46-1.49 GB -> 1.60-1.63 GB, since its resident
     memory stays near the peak instead of shrinking between steps. Values are unchanged
