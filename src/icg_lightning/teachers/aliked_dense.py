@@ -51,16 +51,20 @@ def centred_padding(height: int, width: int, multiple: int = ALIKED_STRIDE) -> l
     return [pad_w // 2, pad_w - pad_w // 2, pad_h // 2, pad_h - pad_h // 2]
 
 
-def aliked_dense_maps(detector: nn.Module, images: Tensor) -> tuple[Tensor, Tensor]:
+def aliked_dense_maps(
+    detector: nn.Module, images: Tensor, channels_last: bool | None = None
+) -> tuple[Tensor, Tensor]:
     """ALIKED's L2-normalised feature map and score map, as ``extract_dense_map`` returns them.
 
     Args:
         detector: a kornia ``ALIKED`` (any of its configurations: the channel split of the score
             head's first layer is read from ``conv1`` ... ``conv4``).
         images: ``[B,3,H,W]`` float in [0, 1].
+        channels_last: assemble the feature map channels-last and normalise it in place
+            (``None``: on the CPU only, see the module docstring).
 
     Returns:
-        ``feature_map`` ``[B,dim,H,W]`` (channels-last strides on the CPU) and ``score_map``
+        ``feature_map`` ``[B,dim,H,W]`` (channels-last strides with ``channels_last``) and ``score_map``
         ``[B,1,H,W]`` in (0, 1).
     """
     height, width = images.shape[-2:]
@@ -91,7 +95,9 @@ def aliked_dense_maps(detector: nn.Module, images: Tensor) -> tuple[Tensor, Tens
     score_map = torch.sigmoid(logits)
 
     # (2) the feature map: channels-last on the CPU, normalised in place over the channels
-    if images.device.type == "cpu":
+    if channels_last is None:
+        channels_last = images.device.type == "cpu"
+    if channels_last:
         ys = [y.contiguous(memory_format=torch.channels_last) for y in ys]
         features = torch.cat([upsample(y) for y in ys], dim=1)
         pixels = features.permute(0, 2, 3, 1)  # a view: [B,H,W,C], C contiguous
