@@ -64,8 +64,8 @@ def aliked_dense_maps(
             (``None``: on the CPU only, see the module docstring).
 
     Returns:
-        ``feature_map`` ``[B,dim,H,W]`` (channels-last strides with ``channels_last``) and ``score_map``
-        ``[B,1,H,W]`` in (0, 1).
+        ``feature_map`` ``[B,dim,H,W]`` (channels-last strides with ``channels_last``) and
+        ``score_map`` ``[B,1,H,W]`` in (0, 1).
     """
     height, width = images.shape[-2:]
     pad = centred_padding(height, width)
@@ -94,7 +94,7 @@ def aliked_dense_maps(
         logits = layer(logits)
     score_map = torch.sigmoid(logits)
 
-    # (2) the feature map: channels-last on the CPU, normalised in place over the channels
+    # (2) the feature map: channels-last (default on the CPU), normalised in place
     if channels_last is None:
         channels_last = images.device.type == "cpu"
     if channels_last:
