@@ -26,7 +26,7 @@ from icg_lightning.teachers import (
     rename_lightglue_keys,
     teacher_size,
 )
-from icg_lightning.teachers.aliked_dense import aliked_dense_maps, centred_padding
+from icg_lightning.teachers.aliked_dense import aliked_dense_maps
 from icg_lightning.teachers.superglue import log_optimal_transport
 from icg_lightning.teachers.superpoint import superpoint_nms
 
@@ -235,12 +235,6 @@ def test_default_teacher_batch_with_blank_image(aliked, motorcycle):
         assert row_sums.min() > 0 and col_sums.min() > 0
     row_sums = out["assignment"][0, :-1][out["kp_mask_l"][0]].sum(1)
     assert row_sums.mean() > 0.85  # confident rows are near 1 (measured 0.95 on the full pair)
-
-
-def test_aliked_centred_padding_by_hand():
-    assert centred_padding(128, 256) == [0, 0, 0, 0]
-    assert centred_padding(100, 150) == [5, 5, 14, 14]  # to 128x160
-    assert centred_padding(101, 33) == [15, 16, 13, 14]  # odd remainders: one more right/bottom
 
 
 @pytest.mark.parametrize("size", [(128, 256), (101, 150)])

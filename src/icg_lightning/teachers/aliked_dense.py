@@ -29,26 +29,19 @@ maps are identical, keypoints within 2e-5 px and the assignment within 1e-4
 
 The module reads the layers of a kornia ``ALIKED`` by their checkpoint names (``block1`` ...
 ``block4``, ``conv1`` ... ``conv4``, ``score_head``), the names its state dict is loaded by; the
-pooling, the activation (SELU), the padding to multiples of 32 (replicate, centred) and the
-upsampling (bilinear, ``align_corners=True``) are ALIKED's, restated here.
+pooling, the activation (SELU) and the upsampling (bilinear, ``align_corners=True``) are
+ALIKED's, restated here; the padding to multiples of 32 is kornia's own ``InputPadder``.
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from kornia.feature.aliked.aliked import InputPadder
 from torch import Tensor, nn
 
 # ALIKED pads its input to a multiple of the backbone's total stride.
 ALIKED_STRIDE = 32
-
-
-def centred_padding(height: int, width: int, multiple: int = ALIKED_STRIDE) -> list[int]:
-    """``F.pad`` widths ``[left, right, top, bottom]`` that bring a size to multiples of
-    ``multiple``, split around the centre (the odd pixel on the right / bottom)."""
-    pad_h = -height % multiple
-    pad_w = -width % multiple
-    return [pad_w // 2, pad_w - pad_w // 2, pad_h // 2, pad_h - pad_h // 2]
 
 
 def aliked_dense_maps(
@@ -67,9 +60,8 @@ def aliked_dense_maps(
         ``feature_map`` ``[B,dim,H,W]`` (channels-last strides with ``channels_last``) and
         ``score_map`` ``[B,1,H,W]`` in (0, 1).
     """
-    height, width = images.shape[-2:]
-    pad = centred_padding(height, width)
-    x = F.pad(images, pad, mode="replicate")
+    padder = InputPadder(*images.shape[-2:], ALIKED_STRIDE)  # ALIKED's own (replicate, centred)
+    x = padder.pad(images)
     padded_size = x.shape[-2:]
 
     x1 = detector.block1(x)
@@ -106,5 +98,4 @@ def aliked_dense_maps(
     else:
         features = F.normalize(torch.cat([upsample(y) for y in ys], dim=1), p=2.0, dim=1)
 
-    crop = (..., slice(pad[2], padded_size[0] - pad[3]), slice(pad[0], padded_size[1] - pad[1]))
-    return features[crop], score_map[crop]
+    return padder.unpad(features), padder.unpad(score_map)
