@@ -263,9 +263,10 @@ def test_aliked_detect_equals_kornias_forward(aliked, motorcycle, size):
     with torch.no_grad():
         planar, planar_scores = aliked_dense_maps(detector, images, channels_last=False)
         their_planar, _ = detector.extract_dense_map(images, channels_last=False)
-    assert planar.stride(-1) == 1 and torch.equal(planar_scores, scores)
+    assert planar.stride(-1) == 1
+    torch.testing.assert_close(planar_scores, scores, atol=1e-5, rtol=0)  # conv layouts differ
     torch.testing.assert_close(planar, their_planar, atol=1e-5, rtol=0)
-    torch.testing.assert_close(planar, features, atol=1e-6, rtol=0)
+    torch.testing.assert_close(planar, features, atol=1e-5, rtol=0)
     counts = []
     for a, b in zip(ours, theirs):
         assert a.keypoints.shape == b.keypoints.shape

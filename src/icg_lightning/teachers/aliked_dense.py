@@ -4,7 +4,8 @@ kornia's ``ALIKED.extract_dense_map`` builds the full-resolution 128-channel map
 ``x1234 = cat(y1, up2(y2), up8(y3), up32(y4))`` (each ``y`` 32 channels), runs the score head
 on it and normalises it per pixel. At a training batch (8 views of 128x256) that map is 134 MB,
 and it is read and written several times: upsampling, concatenation, a 1x1 convolution, a layout
-copy, a norm and a division. Two exact rewrites remove most of those passes:
+copy, a norm and a division. Three rewrites that change only the rounding remove most of those
+passes and of the layout copies:
 
 1. **The score head's first layer is a 1x1 convolution, and it commutes with the bilinear
    upsampling.** Both are linear (and bilinear weights sum to 1, so a bias would pass through), so
@@ -15,14 +16,19 @@ copy, a norm and a division. Two exact rewrites remove most of those passes:
    contiguous channel axis (kornia's CPU path normalises an NHWC copy of the NCHW map); on other
    devices it is the NCHW concatenation normalised over dim 1, as kornia does there (its
    docstring: NHWC is slower on CUDA).
+3. **On the CPU the backbone runs channels-last**: the padded input is made NHWC, so oneDNN's
+   convolutions of blocks 1 and 2 and of the heads run in their native layout instead of
+   reordering an NCHW map at every layer (the deformable blocks 3 and 4 return NCHW; their
+   maps are 1/64 and 1/1024 of the pixels).
 
 Measured on 2 CPU threads, 8 views of 128x256 (the bench's synthetic batch), the two in turn in
 one process, medians of 12 calls, with the entry points' allocator setting
-(``utils.keep_freed_memory``): kornia's ``extract_dense_map(channels_last=True)`` 0.165 s, this
-0.137 s; the whole teacher (detection, interest maps, LightGlue on 4 pairs) 0.371 -> 0.346 s.
+(``utils.keep_freed_memory``): kornia's ``extract_dense_map(channels_last=True)`` 0.165 s,
+rewrites 1 and 2 0.137 s, all three 0.117 s; with rewrites 1 and 2, the whole teacher
+(detection, interest maps, LightGlue on 4 pairs) 0.371 -> 0.346 s.
 Without that setting, where every large tensor is a fresh ``mmap``, the gap is wider (kornia's
 ``ALIKED.forward`` 0.351 s against ``AlikedLightGlue.detect`` 0.262 s). The outputs differ by
-rounding only: score map and features within 1e-6; on that batch the keypoint masks and interest
+rounding only: score map and features within 3e-6; on that batch the keypoint masks and interest
 maps are identical, keypoints within 2e-5 px and the assignment within 1e-4
 (``tests/test_teachers.py`` checks keypoints, scores and descriptors against kornia's
 ``ALIKED.forward``).
@@ -60,9 +66,15 @@ def aliked_dense_maps(
         ``feature_map`` ``[B,dim,H,W]`` (channels-last strides with ``channels_last``) and
         ``score_map`` ``[B,1,H,W]`` in (0, 1).
     """
+    if channels_last is None:
+        channels_last = images.device.type == "cpu"
     padder = InputPadder(*images.shape[-2:], ALIKED_STRIDE)  # ALIKED's own (replicate, centred)
     x = padder.pad(images)
     padded_size = x.shape[-2:]
+    if channels_last:
+        # (3) oneDNN's convolutions run channels-last natively; an NCHW input is reordered at
+        # every layer. The weights can stay NCHW: oneDNN reorders those once per call, cheaply.
+        x = x.contiguous(memory_format=torch.channels_last)
 
     x1 = detector.block1(x)
     x2 = detector.block2(F.avg_pool2d(x1, 2))
@@ -87,9 +99,8 @@ def aliked_dense_maps(
     score_map = torch.sigmoid(logits)
 
     # (2) the feature map: channels-last (default on the CPU), normalised in place
-    if channels_last is None:
-        channels_last = images.device.type == "cpu"
     if channels_last:
+        # the deformable blocks 3 and 4 return NCHW; their maps are tiny to convert
         ys = [y.contiguous(memory_format=torch.channels_last) for y in ys]
         features = torch.cat([upsample(y) for y in ys], dim=1)
         pixels = features.permute(0, 2, 3, 1)  # a view: [B,H,W,C], C contiguous
