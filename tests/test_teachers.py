@@ -277,6 +277,45 @@ def test_aliked_detect_equals_kornias_forward(aliked, motorcycle, size):
     assert counts[0] > 50 and counts[1] > 50 and counts[2] < 20, counts  # texture, blank
 
 
+def test_packed_lightglue_equals_kornias_forward_per_pair(aliked, motorcycle):
+    """``match_pairs`` (the pairs packed, ``lightglue_packed``) against kornia's
+    ``LightGlue.forward`` on each pair alone: three Motorcycle pairs of different keypoint
+    counts, and one whose left image has a single keypoint."""
+    left, right, _ = motorcycle
+    crops = [(100, 200), (250, 350), (40, 420)]
+    images = torch.cat(
+        [left[..., y : y + 96, x : x + 160] for y, x in crops]
+        + [right[..., y : y + 96, x : x + 160] for y, x in crops]
+    )
+    with torch.no_grad():
+        feats = aliked.detect(images)
+        one = feats[0]._replace(keypoints=feats[0].keypoints[:1])
+        one = one._replace(scores=one.scores[:1], descriptors=one.descriptors[:1])
+        pairs = [(feats[i], feats[3 + i]) for i in range(3)] + [(one, feats[4])]
+        packed = aliked.match_pairs(pairs, (96, 160))
+        single = [aliked.match(f0, f1, (96, 160)) for f0, f1 in pairs]
+    counts = [len(f0.scores) for f0, _ in pairs[:3]]
+    assert len(set(counts)) == 3 and min(counts) > 20, counts  # the packing has segments to cut
+    for a, b in zip(packed, single):
+        assert a.shape == b.shape and a[-1, -1] == 0
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+    assert packed[3].shape[0] == 2
+
+
+def test_packed_lightglue_refuses_pruning(aliked):
+    from kornia.feature import LightGlue
+
+    from icg_lightning.teachers.lightglue_packed import packed_log_assignments
+
+    pruning = LightGlue(features=None, input_dim=128)  # kornia's defaults prune and stop early
+    kpts, desc = [torch.ones(3, 2)], [torch.ones(3, 128)]
+    with pytest.raises(ValueError, match="depth_confidence=-1"):
+        packed_log_assignments(pruning, kpts, kpts, desc, desc, torch.tensor([[8.0, 8.0]]))
+    with pytest.raises(ValueError, match="at least one keypoint"):
+        empty = [torch.ones(0, 2)]
+        packed_log_assignments(aliked.matcher, empty, kpts, [torch.ones(0, 128)], desc, kpts[0][:1])
+
+
 def test_default_teacher_motorcycle_half_resolution(motorcycle):
     # Cheap variant of the full-resolution test: the teacher runs at resize=0.5, keypoints come back in
     # full-resolution pixels, checked against the full-resolution GT. Measured: 236 matches,

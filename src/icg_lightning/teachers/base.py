@@ -127,6 +127,13 @@ class Teacher(nn.Module):
         """
         raise NotImplementedError
 
+    def match_pairs(
+        self, pairs: list[tuple[LocalFeatures, LocalFeatures]], size: tuple[int, int]
+    ) -> list[Tensor]:
+        """``match`` of several pairs (each ``m, n >= 1``); a teacher that can run the pairs of
+        a batch together overrides this, with the same result as one ``match`` per pair."""
+        return [self.match(f0, f1, size) for f0, f1 in pairs]
+
     # ------------------------------------------------------------------ frozen behaviour
     def freeze(self) -> Teacher:
         """Turn off gradients and training mode; subclasses call it after loading weights."""
@@ -178,8 +185,11 @@ class Teacher(nn.Module):
             feats = [self.select(f, scale, height, width) for f in self.detect(images)]
             out = self.pack(feats[:b], "l", scale, height, width)
             out.update(self.pack(feats[b:], "r", scale, height, width))
+            pairs = list(zip(feats[:b], feats[b:]))
+            matched = [i for i, (f0, f1) in enumerate(pairs) if len(f0.scores) and len(f1.scores)]
+            probs = dict(zip(matched, self.match_pairs([pairs[i] for i in matched], size)))
             out["assignment"] = torch.stack(
-                [self.pad_assignment(f0, f1, size) for f0, f1 in zip(feats[:b], feats[b:])]
+                [self.pad_assignment(f0, f1, probs.get(i)) for i, (f0, f1) in enumerate(pairs)]
             )
         return out
 
@@ -254,16 +264,17 @@ class Teacher(nn.Module):
         return resized[0, 0]
 
     def pad_assignment(
-        self, feats0: LocalFeatures, feats1: LocalFeatures, size: tuple[int, int]
+        self, feats0: LocalFeatures, feats1: LocalFeatures, probs: Tensor | None
     ) -> Tensor:
-        """``[K+1,K+1]`` assignment of one pair; an image without keypoints matches nothing."""
+        """``[K+1,K+1]`` assignment of one pair from the matcher's ``probs`` ``[m+1,n+1]``;
+        ``None`` for a pair with an image without keypoints, which matches nothing."""
         k, m, n = self.max_keypoints, len(feats0.scores), len(feats1.scores)
         out = torch.zeros(k + 1, k + 1, device=feats0.scores.device)
-        if m == 0 or n == 0:
+        if probs is None:
             out[:m, k] = 1.0
             out[k, :n] = 1.0
             return out
-        probs = self.match(feats0, feats1, size).float()
+        probs = probs.float()
         out[:m, :n] = probs[:m, :n]
         out[:m, k] = probs[:m, n]
         out[k, :n] = probs[m, :n]

@@ -13,8 +13,11 @@ softmax_col(S)_ij`` and ``P_i,dustbin = 1 - σ(z_i)``. A row of a real keypoint 
 or its match is certain in both directions, and close to 1 for the confident rows. The ICG soft
 loss (paper, eq. 2) renormalises each row and column itself, so the raw probabilities are kept.
 
-kornia's LightGlue cannot mask the last assignment layer, so a batch runs one pair at a time on
-its real keypoints; the base class pads the result to ``K``.
+kornia's LightGlue cannot mask the last assignment layer, so it would run a batch one pair at a
+time on its real keypoints. The teacher runs the pairs of a batch together instead, with
+``lightglue_packed`` (the same network on the keypoints of all images packed along one axis: the
+same result per pair up to rounding, 0.123 s against 0.180 s for the 4 pairs of the bench's
+batch on 2 CPU threads); the base class pads the result to ``K``.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from torch import Tensor
 
 from .aliked_dense import aliked_dense_maps
 from .base import LocalFeatures, Teacher
+from .lightglue_packed import packed_log_assignments
 from .superpoint import SuperPoint
 from .weights import (
     load_strict,
@@ -66,12 +70,34 @@ def build_lightglue(
 
 
 class LightGlueTeacher(Teacher):
-    """A detector (set by the subclass) followed by LightGlue, matched one pair at a time."""
+    """A detector (set by the subclass) followed by LightGlue, the pairs of a batch together."""
 
     matcher: LightGlue
 
+    def match_pairs(
+        self, pairs: list[tuple[LocalFeatures, LocalFeatures]], size: tuple[int, int]
+    ) -> list[Tensor]:
+        """``exp`` of LightGlue's log-assignment ``[m+1,n+1]`` of each pair, the pairs packed
+        (``packed_log_assignments``); equal to ``match`` per pair up to rounding."""
+        if not pairs:
+            return []
+        image_size = pairs[0][0].keypoints.new_tensor([[size[1], size[0]]])  # (W, H)
+        logs = packed_log_assignments(
+            self.matcher,
+            [f0.keypoints for f0, _ in pairs],
+            [f1.keypoints for _, f1 in pairs],
+            [f0.descriptors for f0, _ in pairs],
+            [f1.descriptors for _, f1 in pairs],
+            image_size,
+        )
+        probs = [log.exp() for log in logs]
+        for p in probs:
+            p[-1, -1] = 0.0  # kornia leaves log 0 = 0 there: the corner is no probability
+        return probs
+
     def match(self, feats0: LocalFeatures, feats1: LocalFeatures, size: tuple[int, int]) -> Tensor:
-        """``exp`` of LightGlue's log-assignment ``[m+1,n+1]`` for one pair."""
+        """``exp`` of LightGlue's log-assignment ``[m+1,n+1]`` for one pair, by kornia's
+        ``LightGlue.forward`` (the reference ``match_pairs`` is tested against)."""
         image_size = feats0.keypoints.new_tensor([[size[1], size[0]]])  # LightGlue wants (W, H)
         data = {
             name: {
