@@ -26,7 +26,8 @@ from icg_lightning.teachers import (
     rename_lightglue_keys,
     teacher_size,
 )
-from icg_lightning.teachers.aliked_dense import aliked_dense_maps
+from icg_lightning.teachers.aliked_dense import aliked_branches, aliked_dense_maps
+from icg_lightning.teachers.aliked_sparse import sparse_descriptors
 from icg_lightning.teachers.superglue import log_optimal_transport
 from icg_lightning.teachers.superpoint import superpoint_nms
 
@@ -275,6 +276,32 @@ def test_aliked_detect_equals_kornias_forward(aliked, motorcycle, size):
         torch.testing.assert_close(a.descriptors, b.descriptors, atol=1e-4, rtol=0)
         counts.append(len(a.keypoints))
     assert counts[0] > 50 and counts[1] > 50 and counts[2] < 20, counts  # texture, blank
+
+
+def test_sparse_descriptors_equal_sddh_on_the_dense_map(aliked, motorcycle):
+    """``aliked_sparse`` (the feature map computed only at the pixels the head reads) against
+    kornia's ``SDDH`` on the dense map: DKD's keypoints on a padded Motorcycle crop, and on a
+    blank image keypoints on the border and corners, whose windows are clamped and whose
+    samples fall partly outside the map (zeros there); one image has a single keypoint."""
+    left, right, _ = motorcycle
+    images = torch.cat([left[..., 100:201, 200:350], right[..., 150:251, 300:450]])
+    images = torch.cat([images, torch.full_like(images[:1], 0.5)])
+    detector = aliked.detector
+    with torch.no_grad():
+        branches, score_map = aliked_branches(detector, images)
+        dense = branches.dense()
+        keypoints, _, _ = detector.dkd(score_map)
+        border = torch.tensor([[-1.0, -1.0], [1.0, 1.0], [-1.0, 1.0], [0.999, -0.999], [0.0, 1.0]])
+        keypoints = [keypoints[0], keypoints[1][:1], border]
+        theirs, _ = detector.desc_head(dense, keypoints)
+        ours = sparse_descriptors(detector.desc_head, branches, keypoints)
+        pixels = torch.tensor([0, 149, 150 * 101 - 1, 150 * 101, 3 * 150 * 101 - 1, 7777])
+        at = branches.at(pixels)
+    assert [len(d) for d in ours] == [len(k) for k in keypoints] and len(keypoints[0]) > 30
+    for a, b in zip(ours, theirs):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+    flat = dense.permute(0, 2, 3, 1).reshape(-1, dense.shape[1])
+    torch.testing.assert_close(at, flat[pixels], atol=1e-6, rtol=0)
 
 
 def test_packed_lightglue_equals_kornias_forward_per_pair(aliked, motorcycle):

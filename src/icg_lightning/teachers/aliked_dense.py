@@ -33,6 +33,12 @@ maps are identical, keypoints within 2e-5 px and the assignment within 1e-4
 (``tests/test_teachers.py`` checks keypoints, scores and descriptors against kornia's
 ``ALIKED.forward``).
 
+The teacher no longer builds the dense feature map at all: ``aliked_branches`` stops at the
+four branch maps (``AlikedBranches``) and the score map, and the descriptor head reads the
+feature map only at the pixels it samples (``AlikedBranches.at``, ``aliked_sparse``): 0.112 s
+against 0.140 s for the detection with the dense map, in one run. ``AlikedBranches.dense`` and
+``aliked_dense_maps`` remain the reference the tests compare with kornia's.
+
 The module reads the layers of a kornia ``ALIKED`` by their checkpoint names (``block1`` ...
 ``block4``, ``conv1`` ... ``conv4``, ``score_head``), the names its state dict is loaded by; the
 pooling, the activation (SELU) and the upsampling (bilinear, ``align_corners=True``) are
@@ -50,27 +56,125 @@ from torch import Tensor, nn
 ALIKED_STRIDE = 32
 
 
-def aliked_dense_maps(
+class AlikedBranches:
+    """ALIKED's four branch maps before upsampling, and the pixels of the image among them.
+
+    ``x1234`` (module docstring) is ``cat`` of these maps upsampled to the padded input size,
+    cropped to the image and normalised per pixel. ``dense`` builds it whole; ``at`` gives its
+    values at chosen pixels only, which is all the descriptor head reads
+    (``aliked_sparse.sparse_descriptors``).
+
+    Args:
+        maps: ``[B,c_i,h_i,w_i]`` per branch (``c_i`` 32 for every released ALIKED), the first at
+            the padded input size ``padded_size``.
+        padder: the ``InputPadder`` that padded the input.
+        image_size: ``(H, W)`` of the input before padding.
+        channels_last: how ``dense`` assembles the map (module docstring, rewrite 2).
+    """
+
+    def __init__(
+        self,
+        maps: list[Tensor],
+        padder: InputPadder,
+        image_size: tuple[int, int],
+        channels_last: bool,
+    ) -> None:
+        self.maps, self.padder, self.channels_last = maps, padder, channels_last
+        self.image_size = image_size
+        self.padded_size = tuple(maps[0].shape[-2:])
+        # Where the image lies in the padded grid, read off kornia's own unpad.
+        rows = torch.arange(self.padded_size[0])[:, None].expand(*self.padded_size)
+        cols = torch.arange(self.padded_size[1])[None, :].expand(*self.padded_size)
+        self.top, self.left = int(padder.unpad(rows)[0, 0]), int(padder.unpad(cols)[0, 0])
+
+    def upsample(self, y: Tensor) -> Tensor:
+        """One branch map at the padded input size (ALIKED's bilinear, ``align_corners=True``)."""
+        if tuple(y.shape[-2:]) == self.padded_size:
+            return y
+        return F.interpolate(y, size=self.padded_size, mode="bilinear", align_corners=True)
+
+    def dense(self) -> Tensor:
+        """The normalised feature map ``[B,dim,H,W]``, as ``extract_dense_map`` returns it."""
+        if self.channels_last:
+            # the deformable blocks 3 and 4 return NCHW; their maps are tiny to convert
+            ys = [y.contiguous(memory_format=torch.channels_last) for y in self.maps]
+            features = torch.cat([self.upsample(y) for y in ys], dim=1)
+            pixels = features.permute(0, 2, 3, 1)  # a view: [B,H,W,C], C contiguous
+            norm = torch.linalg.vector_norm(pixels, dim=-1, keepdim=True).clamp_min_(1e-12)
+            pixels.div_(norm)
+        else:
+            features = torch.cat([self.upsample(y) for y in self.maps], dim=1)
+            features = F.normalize(features, p=2.0, dim=1)
+        return self.padder.unpad(features)
+
+    def at(self, index: Tensor) -> Tensor:
+        """``dense()`` at some pixels: ``[P,dim]`` for flat indices ``[P]`` into ``[B,H,W]``.
+
+        Each upsampled value is computed as ``F.interpolate`` does on the CPU (source position
+        ``dst * (in - 1) / (out - 1)`` in float32, the lower neighbour by truncation, the upper
+        one clamped to the map, weights ``1 - l`` and ``l``), so it equals the dense map's value
+        up to the order of the sums.
+        """
+        values, inverse = self.distinct_at(index)
+        return values[inverse]
+
+    def distinct_at(self, index: Tensor) -> tuple[Tensor, Tensor]:
+        """``at`` computing each distinct pixel once: ``values`` ``[U,dim]`` of the distinct
+        pixels and ``inverse`` ``[P]``, with ``at(index) == values[inverse]`` (neighbouring
+        samples share most of their pixels)."""
+        index, inverse = torch.unique(index, return_inverse=True)
+        height, width = self.image_size
+        image = index // (height * width)
+        row = (index // width) % height + self.top
+        col = index % width + self.left
+        parts = []
+        for y in self.maps:
+            h, w = y.shape[-2:]
+            pixels = y.permute(0, 2, 3, 1).reshape(-1, y.shape[1])  # a view when channels-last
+            first = image * h  # first row of each pixel's image in the stacked maps
+            if (h, w) == self.padded_size:
+                parts.append(pixels.index_select(0, (first + row) * w + col))
+                continue
+            r0, r1, lr = _source_pixels(row, h, self.padded_size[0])
+            c0, c1, lc = _source_pixels(col, w, self.padded_size[1])
+            rows0, rows1 = (first + r0) * w, (first + r1) * w
+            # index_select: faster than advanced indexing on the CPU (measured)
+            top = torch.lerp(
+                pixels.index_select(0, rows0 + c0), pixels.index_select(0, rows0 + c1), lc
+            )
+            bottom = torch.lerp(
+                pixels.index_select(0, rows1 + c0), pixels.index_select(0, rows1 + c1), lc
+            )
+            parts.append(torch.lerp(top, bottom, lr))
+        return F.normalize(torch.cat(parts, dim=1), p=2.0, dim=1), inverse
+
+
+def _source_pixels(dst: Tensor, size_in: int, size_out: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Neighbours ``[P]`` and weight ``[P,1]`` of output pixels ``dst`` in a bilinear,
+    ``align_corners=True`` upsampling from ``size_in`` to ``size_out`` (PyTorch's CPU formula)."""
+    scale = (size_in - 1) / (size_out - 1) if size_out > 1 else 0.0
+    src = dst.to(torch.float32) * torch.tensor(scale, dtype=torch.float32, device=dst.device)
+    low = src.long()  # src >= 0: truncation is the floor
+    high = torch.where(low < size_in - 1, low + 1, low)
+    return low, high, (src - low)[:, None]
+
+
+def aliked_branches(
     detector: nn.Module, images: Tensor, channels_last: bool | None = None
-) -> tuple[Tensor, Tensor]:
-    """ALIKED's L2-normalised feature map and score map, as ``extract_dense_map`` returns them.
+) -> tuple[AlikedBranches, Tensor]:
+    """ALIKED's branch maps (``AlikedBranches``) and its score map ``[B,1,H,W]`` in (0, 1).
 
     Args:
         detector: a kornia ``ALIKED`` (any of its configurations: the channel split of the score
             head's first layer is read from ``conv1`` ... ``conv4``).
         images: ``[B,3,H,W]`` float in [0, 1].
-        channels_last: assemble the feature map channels-last and normalise it in place
+        channels_last: run the backbone and assemble a dense feature map channels-last
             (``None``: on the CPU only, see the module docstring).
-
-    Returns:
-        ``feature_map`` ``[B,dim,H,W]`` (channels-last strides with ``channels_last``) and
-        ``score_map`` ``[B,1,H,W]`` in (0, 1).
     """
     if channels_last is None:
         channels_last = images.device.type == "cpu"
     padder = InputPadder(*images.shape[-2:], ALIKED_STRIDE)  # ALIKED's own (replicate, centred)
     x = padder.pad(images)
-    padded_size = x.shape[-2:]
     if channels_last:
         # (3) oneDNN's convolutions run channels-last natively; an NCHW input is reordered at
         # every layer. The weights can stay NCHW: oneDNN reorders those once per call, cheaply.
@@ -82,31 +186,31 @@ def aliked_dense_maps(
     x4 = detector.block4(F.avg_pool2d(x3, 4))
     projections = (detector.conv1, detector.conv2, detector.conv3, detector.conv4)
     ys = [torch.selu(conv(xi)) for conv, xi in zip(projections, (x1, x2, x3, x4))]
-
-    def upsample(y: Tensor) -> Tensor:
-        if y.shape[-2:] == padded_size:
-            return y
-        return F.interpolate(y, size=padded_size, mode="bilinear", align_corners=True)
+    branches = AlikedBranches(ys, padder, tuple(images.shape[-2:]), channels_last)
 
     # (1) the first 1x1 layer of the score head, applied per branch before the upsampling
     first, *rest = detector.score_head
     weights = first.weight.split([y.shape[1] for y in ys], dim=1)
-    logits = sum(upsample(F.conv2d(y, w)) for y, w in zip(ys, weights))
+    logits = sum(branches.upsample(F.conv2d(y, w)) for y, w in zip(ys, weights))
     if first.bias is not None:  # ALIKED's has none; a bias would pass through the upsampling
         logits = logits + first.bias.view(-1, 1, 1)
     for layer in rest:
         logits = layer(logits)
-    score_map = torch.sigmoid(logits)
+    return branches, padder.unpad(torch.sigmoid(logits))
 
-    # (2) the feature map: channels-last (default on the CPU), normalised in place
-    if channels_last:
-        # the deformable blocks 3 and 4 return NCHW; their maps are tiny to convert
-        ys = [y.contiguous(memory_format=torch.channels_last) for y in ys]
-        features = torch.cat([upsample(y) for y in ys], dim=1)
-        pixels = features.permute(0, 2, 3, 1)  # a view: [B,H,W,C], C contiguous
-        norm = torch.linalg.vector_norm(pixels, dim=-1, keepdim=True).clamp_min_(1e-12)
-        pixels.div_(norm)
-    else:
-        features = F.normalize(torch.cat([upsample(y) for y in ys], dim=1), p=2.0, dim=1)
 
-    return padder.unpad(features), padder.unpad(score_map)
+def aliked_dense_maps(
+    detector: nn.Module, images: Tensor, channels_last: bool | None = None
+) -> tuple[Tensor, Tensor]:
+    """ALIKED's L2-normalised feature map and score map, as ``extract_dense_map`` returns them.
+
+    Args:
+        detector, images, channels_last: as ``aliked_branches``; with ``channels_last`` the
+            feature map is assembled channels-last and normalised in place (rewrite 2).
+
+    Returns:
+        ``feature_map`` ``[B,dim,H,W]`` (channels-last strides with ``channels_last``) and
+        ``score_map`` ``[B,1,H,W]`` in (0, 1).
+    """
+    branches, score_map = aliked_branches(detector, images, channels_last)
+    return branches.dense(), score_map

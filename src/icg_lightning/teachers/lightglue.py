@@ -30,7 +30,8 @@ from kornia.feature import ALIKED, DISK, LightGlue
 from kornia.feature.disk.detector import heatmap_to_keypoints
 from torch import Tensor
 
-from .aliked_dense import aliked_dense_maps
+from .aliked_dense import aliked_branches
+from .aliked_sparse import sparse_descriptors
 from .base import LocalFeatures, Teacher
 from .lightglue_packed import packed_log_assignments
 from .superpoint import SuperPoint
@@ -168,18 +169,22 @@ class AlikedLightGlue(LightGlueTeacher):
         return (scores > self.detection_threshold) & inner
 
     def detect(self, images: Tensor) -> list[LocalFeatures]:
-        """kornia's ``ALIKED.forward``, step by step, with the dense maps of ``aliked_dense``.
+        """kornia's ``ALIKED.forward``, step by step, with ``aliked_dense`` and ``aliked_sparse``.
 
-        The steps are ALIKED's: dense maps, DKD (NMS, sub-pixel refinement, threshold, top-K),
-        the SDDH descriptor head at the keypoints, keypoints from [-1, 1] to pixels. Doing them
-        here keeps the score map for the interest map, and computes the dense maps with less
-        memory traffic (``aliked_dense_maps``: the same values up to rounding; 0.164 s against
-        kornia's forward 0.191 s for 8 views of 128x256 on 2 CPU threads).
+        The steps are ALIKED's: the backbone and the score map, DKD (NMS, sub-pixel refinement,
+        threshold, top-K), the SDDH descriptor head at the keypoints, keypoints from [-1, 1] to
+        pixels. Doing them here keeps the score map for the interest map, computes it with less
+        memory traffic (``aliked_branches``) and lets the descriptor head read the feature map
+        only at the pixels it samples (``sparse_descriptors``), so the dense 128-channel map is
+        never built. The same values up to rounding; for the 8 views of 128x256 of the bench on
+        2 CPU threads, kornia's forward took 0.191 s, this 0.164 s with the dense map (rewrites
+        1 and 2 of ``aliked_dense``) and 0.112 s now (0.140 s with the dense map, in the same
+        run).
         """
         height, width = images.shape[-2:]
-        feature_map, score_map = aliked_dense_maps(self.detector, images)
+        branches, score_map = aliked_branches(self.detector, images)
         keypoints, scores, _ = self.detector.dkd(score_map)
-        descriptors, _ = self.detector.desc_head(feature_map, keypoints)
+        descriptors = sparse_descriptors(self.detector.desc_head, branches, keypoints)
         to_pixels = images.new_tensor([width - 1, height - 1]) / 2.0
         interest = self.interest_maps(score_map)
         return [
