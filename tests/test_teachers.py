@@ -399,6 +399,42 @@ def test_reduced_resolution_teacher_against_the_full_one_on_crops(resize, crop_b
     assert kept < 0.9 and iou < 0.5  # the cheaper teacher is another teacher
 
 
+def test_bf16_matcher_against_the_float32_one_on_crops(crop_batch):
+    """What ``matcher_precision=bf16-mixed`` (LightGlue's layers under bfloat16 autocast)
+    changes in the ICG targets on the two crops: keypoints and interest maps not at all, the
+    assignment a little, and so ``L_cross_soft`` of one fixed student (the other losses read
+    no assignment)."""
+    left, right = crop_batch["left"], crop_batch["right"]
+    full = AlikedLightGlue(max_keypoints=512)(left, right)
+    bf16 = AlikedLightGlue(max_keypoints=512, matcher_precision="bf16-mixed")(left, right)
+    for key in ("keypoints_l", "keypoints_r", "kp_mask_l", "kp_mask_r", "interest_l"):
+        assert torch.equal(full[key], bf16[key]), key
+    assert bf16["assignment"].dtype == torch.float32
+    difference, same_best = [], []
+    for i in range(2):
+        rows = torch.cat([full["kp_mask_l"][i], torch.tensor([True])])
+        cols = torch.cat([full["kp_mask_r"][i], torch.tensor([True])])
+        a, b = full["assignment"][i][rows][:, cols], bf16["assignment"][i][rows][:, cols]
+        difference.append((a - b).abs())
+        same_best.append((a[:-1].argmax(1) == b[:-1].argmax(1)).float().mean())
+    largest = max(float(d.max()) for d in difference)
+    mean = float(torch.cat([d.flatten() for d in difference]).mean())
+    torch.manual_seed(0)
+    heads = ICGHeads(feature_channels=32)
+    feats = torch.randn(2, 32, 32, 64), torch.randn(2, 32, 32, 64)
+    with torch.no_grad():
+        on_full, _ = heads(*feats, full, crop_batch)
+        on_bf16, _ = heads(*feats, bf16, crop_batch)
+    change = {k: round(float(on_bf16[k] / on_full[k] - 1), 4) for k in on_full}
+    same = float(torch.stack(same_best).mean())
+    print(f"bf16 matcher: max {largest:.3f}, mean {mean:.2e}, same best {same:.3f}, {change}")  # noqa: T201
+    assert change["intra"] == 0 and change["cross_hard"] == 0
+    assert 0 < abs(change["cross_soft"]) < 0.01, change  # measured (README, "Speed")
+    assert 0 < largest < 0.3 and mean < 1e-3 and same > 0.95, (largest, mean, same)
+    with pytest.raises(ValueError, match="matcher_precision must be one of"):
+        AlikedLightGlue(matcher_precision="bf16")
+
+
 def test_default_teacher_motorcycle_full_resolution(motorcycle):
     # Measured (741x500, K=2048, 1320 / 1384 keypoints): 945 mutual matches, 837 with finite
     # GT, 82.6 % of those within 1 px. ~7 s on one thread, so it stays in the default suite.

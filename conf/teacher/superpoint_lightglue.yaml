@@ -18,6 +18,10 @@ remove_borders: 4
 input_mode: gray
 # Teacher resolution: null = input size; a float = scale factor; an int = long side in px.
 resize: null
+# LightGlue's transformer layers in float32 (32-true: LightGlue's own result) or under bfloat16
+# autocast (bf16-mixed: another teacher, cheaper where bfloat16 matrix products are fast;
+# detector and assignment head stay float32; README, "Speed").
+matcher_precision: 32-true
 # Teacher cache (icg_lightning/teacher_cache.py): null runs the teacher on every training batch;
 # a folder runs it once per training pair at the stored size and reuses its outputs, brought
 # through each sample's crop / resize / y shift (the teacher then sees the clean image).

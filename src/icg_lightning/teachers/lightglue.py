@@ -44,6 +44,8 @@ from .weights import (
 
 # Descriptor sizes of the released LightGlue models (kornia's presets, facts of the checkpoints).
 LIGHTGLUE_INPUT_DIM = {"aliked": 128, "disk": 128, "superpoint": 256}
+# ``matcher_precision``: Lightning's spellings of the two precisions the matcher can run in.
+MATCHER_PRECISIONS = ("32-true", "bf16-mixed")
 
 
 def build_lightglue(
@@ -71,9 +73,27 @@ def build_lightglue(
 
 
 class LightGlueTeacher(Teacher):
-    """A detector (set by the subclass) followed by LightGlue, the pairs of a batch together."""
+    """A detector (set by the subclass) followed by LightGlue, the pairs of a batch together.
+
+    ``matcher_precision`` (an argument of every LightGlue teacher): ``"32-true"`` (default) is
+    LightGlue's float32 result. ``"bf16-mixed"`` runs its 9 transformer layers under bfloat16
+    autocast (``packed_log_assignments(layers_bf16=True)``); the detector, the keypoints, the
+    interest maps and the assignment head stay float32. That is another teacher, not a faster
+    path to the same one: on the bench's batch (2 CPU threads with AMX) LightGlue took 0.100 s
+    against 0.167 s in one A/B, and the assignment differed by up to 0.17 (mean 1e-4 per entry);
+    README's speed section has the figures on the cache test's Motorcycle crops.
+    """
 
     matcher: LightGlue
+    matcher_precision: str = "32-true"
+
+    def set_matcher_precision(self, precision: str) -> None:
+        """Check and set ``matcher_precision`` (subclasses call it from ``__init__``)."""
+        if precision not in MATCHER_PRECISIONS:
+            raise ValueError(
+                f"matcher_precision must be one of {MATCHER_PRECISIONS}, got {precision!r}"
+            )
+        self.matcher_precision = precision
 
     def match_pairs(
         self, pairs: list[tuple[LocalFeatures, LocalFeatures]], size: tuple[int, int]
@@ -90,6 +110,7 @@ class LightGlueTeacher(Teacher):
             [f0.descriptors for f0, _ in pairs],
             [f1.descriptors for _, f1 in pairs],
             image_size,
+            layers_bf16=self.matcher_precision == "bf16-mixed",
         )
         probs = [log.exp() for log in logs]
         for p in probs:
@@ -98,7 +119,7 @@ class LightGlueTeacher(Teacher):
 
     def match(self, feats0: LocalFeatures, feats1: LocalFeatures, size: tuple[int, int]) -> Tensor:
         """``exp`` of LightGlue's log-assignment ``[m+1,n+1]`` for one pair, by kornia's
-        ``LightGlue.forward`` (the reference ``match_pairs`` is tested against)."""
+        ``LightGlue.forward`` in float32 (the reference ``match_pairs`` is tested against)."""
         image_size = feats0.keypoints.new_tensor([[size[1], size[0]]])  # LightGlue wants (W, H)
         data = {
             name: {
@@ -123,6 +144,7 @@ class AlikedLightGlue(LightGlueTeacher):
         nms_radius: ALIKED's NMS radius (window ``2r+1``).
         input_mode, resize: see ``Teacher``.
         detector_weights, matcher_weights: ``None`` = the files inside the wheel, else a path.
+        matcher_precision: ``"32-true"`` or ``"bf16-mixed"`` (``LightGlueTeacher``).
     """
 
     def __init__(
@@ -136,8 +158,10 @@ class AlikedLightGlue(LightGlueTeacher):
         matcher_weights: str | None = None,
         cache: str | None = None,
         cache_keypoints: int = 2048,
+        matcher_precision: str = "32-true",
     ) -> None:
         super().__init__(max_keypoints, input_mode, resize, cache, cache_keypoints)
+        self.set_matcher_precision(matcher_precision)
         self.detection_threshold = detection_threshold
         self.nms_radius = nms_radius
         self.detector = ALIKED(
@@ -203,6 +227,7 @@ class DiskLightGlue(LightGlueTeacher):
         input_mode, resize: see ``Teacher``. Sizes that are not multiples of 16 are zero-padded
             at the bottom/right by DISK itself and the maps cropped back.
         detector_weights, matcher_weights: ``None`` = the files inside the wheel, else a path.
+        matcher_precision: ``"32-true"`` or ``"bf16-mixed"`` (``LightGlueTeacher``).
     """
 
     def __init__(
@@ -216,8 +241,10 @@ class DiskLightGlue(LightGlueTeacher):
         matcher_weights: str | None = None,
         cache: str | None = None,
         cache_keypoints: int = 2048,
+        matcher_precision: str = "32-true",
     ) -> None:
         super().__init__(max_keypoints, input_mode, resize, cache, cache_keypoints)
+        self.set_matcher_precision(matcher_precision)
         self.detection_threshold = detection_threshold
         self.nms_radius = nms_radius
         self.detector = DISK()
@@ -261,6 +288,7 @@ class SuperPointLightGlue(LightGlueTeacher):
         lightglue_weights: cvg's ``superpoint_lightglue.pth`` (LightGlue release v0.1_arxiv).
         max_keypoints, nms_radius, detection_threshold, remove_borders: SuperPoint's options.
         resize: see ``Teacher``; the input is always grayscale for SuperPoint.
+        matcher_precision: ``"32-true"`` or ``"bf16-mixed"`` (``LightGlueTeacher``).
     """
 
     in_channels = 1
@@ -277,8 +305,10 @@ class SuperPointLightGlue(LightGlueTeacher):
         resize: float | int | None = None,
         cache: str | None = None,
         cache_keypoints: int = 2048,
+        matcher_precision: str = "32-true",
     ) -> None:
         super().__init__(max_keypoints, input_mode, resize, cache, cache_keypoints)
+        self.set_matcher_precision(matcher_precision)
         self.detector = SuperPoint(max_keypoints, detection_threshold, nms_radius, remove_borders)
         self.detector.load_weights(superpoint_weights)
         hint = (

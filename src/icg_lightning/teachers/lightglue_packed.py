@@ -57,6 +57,7 @@ def packed_log_assignments(
     descriptors0: Sequence[Tensor],
     descriptors1: Sequence[Tensor],
     image_size: Tensor,
+    layers_bf16: bool = False,
 ) -> list[Tensor]:
     """LightGlue's log-assignment of each pair, the pairs run together.
 
@@ -65,10 +66,15 @@ def packed_log_assignments(
         keypoints0, keypoints1: per pair ``[m_p,2]`` and ``[n_p,2]`` (x, y) pixels, ``m_p, n_p >= 1``.
         descriptors0, descriptors1: per pair ``[m_p,D_in]`` and ``[n_p,D_in]``.
         image_size: ``[1,2]`` (W, H) of every image (the teacher runs all at one size).
+        layers_bf16: run the 9 transformer layers under bfloat16 autocast (their matrix
+            products in bfloat16, LayerNorms and softmaxes in float32 as autocast keeps them);
+            the input projection, the positional encoding and the assignment head (its
+            similarities and double softmax) stay float32. Not LightGlue's result: see
+            ``LightGlueTeacher``'s ``matcher_precision``.
 
     Returns:
-        Per pair the log-assignment ``[m_p+1, n_p+1]``, dustbins last, as
-        ``LightGlue.forward(...)["log_assignment"][0]`` of that pair alone.
+        Per pair the log-assignment ``[m_p+1, n_p+1]``, dustbins last, float32; without
+        ``layers_bf16`` as ``LightGlue.forward(...)["log_assignment"][0]`` of that pair alone.
     """
     _check_supported(matcher)
     counts0 = [len(k) for k in keypoints0]
@@ -89,9 +95,11 @@ def packed_log_assignments(
     desc = matcher.input_proj(torch.cat([*descriptors0, *descriptors1]).detach()[None])
     encoding = matcher.posenc(kpts.to(matcher.posenc.Wr.weight.dtype))  # [2,1,1,T,head_dim]
 
-    for layer in matcher.transformers:
-        desc = _self_block(layer.self_attn, desc, encoding, segment)
-        desc = _cross_block(layer.cross_attn, desc, segment, pairs)
+    with torch.autocast(desc.device.type, dtype=torch.bfloat16, enabled=layers_bf16):
+        for layer in matcher.transformers:
+            desc = _self_block(layer.self_attn, desc, encoding, segment)
+            desc = _cross_block(layer.cross_attn, desc, segment, pairs)
+    desc = desc.float()
 
     assignment = matcher.log_assignment[-1]
     mdesc = assignment.final_proj(desc)[0]
