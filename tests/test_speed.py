@@ -23,6 +23,7 @@ from icg_lightning.speed import (
     markdown_block,
     paired_ratio,
     run_speed,
+    teacher_summary,
     timing_stats,
 )
 
@@ -85,6 +86,8 @@ def test_json_record_has_every_field(speed_run):
     assert machine["threads"] == 1 and machine["torch"] == torch.__version__
     assert machine["cpu"] and machine["device"] == "cpu" and machine["device_name"]
     assert record["settings"]["teacher"]["max_keypoints"] == 16
+    assert record["settings"]["teacher"]["matcher_precision"] == "32-true"
+    assert record["settings"]["teacher"]["resize"] is None
     assert record["settings"]["keep_freed_memory"] is True
     assert "clear_refs" in record["memory_method"] or "lower bound" in record["memory_method"]
     entry = record["models"]["gwcnet_cpu"]
@@ -288,3 +291,13 @@ def test_keep_freed_memory_reuses_the_pages_a_step_freed():
     assert applied == "True"
     assert int(before) > 30_000, before  # every 4 KiB page of the large buffers, again
     assert int(after) < int(before), after  # 8 steps; measured 0 to 16,385
+
+
+def test_the_recordsteacher_summary_names_what_makes_another_teacher():
+    base = {"target": "icg_lightning.teachers.AlikedLightGlue", "max_keypoints": 512}
+    assert teacher_summary(base) == "AlikedLightGlue at K = 512"
+    assert teacher_summary({**base, "resize": None, "matcher_precision": "32-true"}) == (
+        "AlikedLightGlue at K = 512"
+    )
+    other = {**base, "resize": 0.5, "matcher_precision": "bf16-mixed"}
+    assert teacher_summary(other) == "AlikedLightGlue at K = 512, resize 0.5, matcher bf16-mixed"

@@ -71,6 +71,7 @@ __all__ = [
     "markdown_block",
     "model_config_path",
     "run_speed",
+    "teacher_summary",
     "timing_stats",
     "write_record",
 ]
@@ -514,13 +515,25 @@ def machine_info(device: torch.device) -> dict[str, Any]:
 
 
 def _short(node: DictConfig | None) -> dict[str, Any] | None:
-    """A teacher / ICG config as the record keeps it: its class and its numeric settings."""
+    """A teacher / ICG config as the record keeps it: its class and its scalar settings."""
     if not node:
         return None
     keep = {
-        k: v for k, v in node.items() if isinstance(v, (int, float)) and not isinstance(v, bool)
+        k: v
+        for k, v in node.items()
+        if k != "_target_" and (v is None or isinstance(v, (int, float, str)))
     }
     return {"target": node._target_, **keep}
+
+
+def teacher_summary(teacher: dict[str, Any]) -> str:
+    """``AlikedLightGlue at K = 512``, with the settings that make it another teacher."""
+    line = f"{teacher['target'].rsplit('.', 1)[-1]} at K = {teacher.get('max_keypoints')}"
+    if teacher.get("resize") is not None:
+        line += f", resize {teacher['resize']}"
+    if teacher.get("matcher_precision") not in (None, "32-true"):
+        line += f", matcher {teacher['matcher_precision']}"
+    return line
 
 
 def model_config_path(name: str) -> Path:
@@ -638,7 +651,7 @@ def markdown_block(record: dict[str, Any]) -> str:
         weights = ", ".join(f"{k} {v:g}" for k, v in s["icg"].items() if k.startswith("lambda"))
         lines.append(
             f"- ICG step: {s['icg']['target'].rsplit('.', 1)[-1]} ({weights}), teacher "
-            f"{s['teacher']['target'].rsplit('.', 1)[-1]} at K = {s['teacher'].get('max_keypoints')}"
+            + teacher_summary(s["teacher"])
         )
     if record.get("note"):
         lines.append(f"- note: {record['note']}")
