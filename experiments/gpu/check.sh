@@ -10,9 +10,11 @@
 #      under bf16;
 #   3. the bench, fp32 and then bf16 + channels_last: forward at 256x512 and 384x1248, and the
 #      training step with icg=none, with ICG + teacher and with the teacher cached (2x256x512);
-#   4. Lightning end to end on the GPU: fast_dev_run of GwcNet-gc in bf16, icg=none and icg=full.
+#   4. Lightning end to end on the GPU: fast_dev_run of GwcNet-gc in bf16, icg=none and icg=full;
+#   5. the teacher's own paths (ALIKED step by step, LightGlue packed) against kornia's on the
+#      device, and both timed (experiments/gpu/teacher_check.py).
 # Everything lands in $OUT (at most 8 files come back): versions.txt, fast_check.md/.json,
-# bench.md, speed_fp32.json, speed_bf16.json and log.txt.
+# bench.md, speed_fp32.json, speed_bf16.json, teacher_check.md and log.txt.
 # On this machine: DEVICE=cpu MODELS=gwcnet_cpu SKIP_INSTALL=1 bash experiments/gpu/check.sh
 # runs the same steps on the CPU networks (a dry run of the script itself).
 set -uo pipefail
@@ -75,4 +77,9 @@ for icg in none full; do
     model="$FIRST" icg=$icg data.prepare.num_train=4 data.prepare.num_test=2 $DATA \
     data.batch_size=2 paths.data_dir="$RUNS/data" hydra.run.dir="$RUNS/train_$icg" 2>&1 | tail -5
 done
+echo "== 5. the teacher's paths against kornia's on the device"
+if [ "$DEVICE" = cuda ]; then TSIZE="256 512"; else TSIZE="64 128"; fi
+# shellcheck disable=SC2086 # $TSIZE holds two numbers
+timeout 90 "$PYTHON" experiments/gpu/teacher_check.py --device "$DEVICE" --size $TSIZE \
+  --out "$OUT/teacher_check.md"
 echo "== done"
