@@ -86,6 +86,14 @@ class AlikedBranches:
         rows = torch.arange(self.padded_size[0])[:, None].expand(*self.padded_size)
         cols = torch.arange(self.padded_size[1])[None, :].expand(*self.padded_size)
         self.top, self.left = int(padder.unpad(rows)[0, 0]), int(padder.unpad(cols)[0, 0])
+        self._rows: list[Tensor] | None = None  # each map as [B*h*w, c] pixel rows, for ``at``
+
+    def pixel_rows(self) -> list[Tensor]:
+        """Each map as ``[B*h_i*w_i, c_i]`` rows of pixels: a view of a channels-last map, one
+        copy (made once) of an NCHW one."""
+        if self._rows is None:
+            self._rows = [y.permute(0, 2, 3, 1).reshape(-1, y.shape[1]) for y in self.maps]
+        return self._rows
 
     def upsample(self, y: Tensor) -> Tensor:
         """One branch map at the padded input size (ALIKED's bilinear, ``align_corners=True``)."""
@@ -112,8 +120,8 @@ class AlikedBranches:
 
         Each upsampled value is computed as ``F.interpolate`` does on the CPU (source position
         ``dst * (in - 1) / (out - 1)`` in float32, the lower neighbour by truncation, the upper
-        one clamped to the map, weights ``1 - l`` and ``l``), so it equals the dense map's value
-        up to the order of the sums.
+        one clamped to the map, weights ``1 - l`` and ``l``, here as ``torch.lerp``), so it
+        equals the dense map's value up to rounding.
         """
         values, inverse = self.distinct_at(index)
         return values[inverse]
@@ -128,9 +136,8 @@ class AlikedBranches:
         row = (index // width) % height + self.top
         col = index % width + self.left
         parts = []
-        for y in self.maps:
+        for y, pixels in zip(self.maps, self.pixel_rows()):
             h, w = y.shape[-2:]
-            pixels = y.permute(0, 2, 3, 1).reshape(-1, y.shape[1])  # a view when channels-last
             first = image * h  # first row of each pixel's image in the stacked maps
             if (h, w) == self.padded_size:
                 parts.append(pixels.index_select(0, (first + row) * w + col))

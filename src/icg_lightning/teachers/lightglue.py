@@ -79,9 +79,11 @@ class LightGlueTeacher(Teacher):
     LightGlue's float32 result. ``"bf16-mixed"`` runs its 9 transformer layers under bfloat16
     autocast (``packed_log_assignments(layers_bf16=True)``); the detector, the keypoints, the
     interest maps and the assignment head stay float32. That is another teacher, not a faster
-    path to the same one: on the bench's batch (2 CPU threads with AMX) LightGlue took 0.100 s
-    against 0.167 s in one A/B, and the assignment differed by up to 0.17 (mean 1e-4 per entry);
-    README's speed section has the figures on the cache test's Motorcycle crops.
+    path to the same one. On the bench's batch (2 CPU threads, a CPU with AMX) the teacher took
+    0.206 s in the training step against 0.247-0.251 s in float32; on the cache test's two
+    Motorcycle crops the assignment moved by up to 0.21 (mean 1.9e-4 per entry), 98 % of its
+    rows kept their best column and ``L_cross_soft`` of a fixed student changed by +0.3 %
+    (``tests/test_teachers.py``; README, "Speed").
     """
 
     matcher: LightGlue
