@@ -282,7 +282,8 @@ def test_sparse_descriptors_equal_sddh_on_the_dense_map(aliked, motorcycle):
     """``aliked_sparse`` (the feature map computed only at the pixels the head reads) against
     kornia's ``SDDH`` on the dense map: DKD's keypoints on a padded Motorcycle crop, and on a
     blank image keypoints on the border and corners, whose windows are clamped and whose
-    samples fall partly outside the map (zeros there); one image has a single keypoint."""
+    samples fall partly outside the map (zeros there); one image has a single keypoint, and a
+    call where one image has none."""
     left, right, _ = motorcycle
     images = torch.cat([left[..., 100:201, 200:350], right[..., 150:251, 300:450]])
     images = torch.cat([images, torch.full_like(images[:1], 0.5)])
@@ -297,11 +298,14 @@ def test_sparse_descriptors_equal_sddh_on_the_dense_map(aliked, motorcycle):
         ours = sparse_descriptors(detector.desc_head, branches, keypoints)
         pixels = torch.tensor([0, 149, 150 * 101 - 1, 150 * 101, 3 * 150 * 101 - 1, 7777])
         at = branches.at(pixels)
+        none = sparse_descriptors(detector.desc_head, branches, [border, border[:0], border])
     assert [len(d) for d in ours] == [len(k) for k in keypoints] and len(keypoints[0]) > 30
     for a, b in zip(ours, theirs):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
     flat = dense.permute(0, 2, 3, 1).reshape(-1, dense.shape[1])
     torch.testing.assert_close(at, flat[pixels], atol=1e-6, rtol=0)
+    assert [tuple(d.shape) for d in none] == [(5, 128), (0, 128), (5, 128)]
+    torch.testing.assert_close(none[2], ours[2], atol=1e-6, rtol=0)
 
 
 def test_packed_lightglue_equals_kornias_forward_per_pair(aliked, motorcycle):
