@@ -16,6 +16,7 @@ from helpers import make_motorcycle_batch
 from icg_lightning.icg import ICGHeads
 from icg_lightning.teachers import (
     AlikedLightGlue,
+    DiskLightGlue,
     LocalFeatures,
     SuperGlue,
     SuperPoint,
@@ -308,10 +309,18 @@ def test_sparse_descriptors_equal_sddh_on_the_dense_map(aliked, motorcycle):
     torch.testing.assert_close(none[2], ours[2], atol=1e-6, rtol=0)
 
 
-def test_packed_lightglue_equals_kornias_forward_per_pair(aliked, motorcycle):
+@pytest.fixture(scope="module")
+def disk():
+    return DiskLightGlue(max_keypoints=256)
+
+
+@pytest.mark.parametrize("name", ["aliked", "disk"])
+def test_packed_lightglue_equals_kornias_forward_per_pair(name, request, motorcycle):
     """``match_pairs`` (the pairs packed, ``lightglue_packed``) against kornia's
-    ``LightGlue.forward`` on each pair alone: three Motorcycle pairs of different keypoint
-    counts, and one whose left image has a single keypoint."""
+    ``LightGlue.forward`` on each pair alone, for both teachers whose weights ship in the
+    wheel: three Motorcycle pairs whose keypoint counts differ, and one whose left image has a
+    single keypoint."""
+    teacher = request.getfixturevalue(name)
     left, right, _ = motorcycle
     crops = [(100, 200), (250, 350), (40, 420)]
     images = torch.cat(
@@ -319,14 +328,14 @@ def test_packed_lightglue_equals_kornias_forward_per_pair(aliked, motorcycle):
         + [right[..., y : y + 96, x : x + 160] for y, x in crops]
     )
     with torch.no_grad():
-        feats = aliked.detect(images)
+        feats = teacher.detect(images)
         one = feats[0]._replace(keypoints=feats[0].keypoints[:1])
         one = one._replace(scores=one.scores[:1], descriptors=one.descriptors[:1])
         pairs = [(feats[i], feats[3 + i]) for i in range(3)] + [(one, feats[4])]
-        packed = aliked.match_pairs(pairs, (96, 160))
-        single = [aliked.match(f0, f1, (96, 160)) for f0, f1 in pairs]
+        packed = teacher.match_pairs(pairs, (96, 160))
+        single = [teacher.match(f0, f1, (96, 160)) for f0, f1 in pairs]
     counts = [len(f0.scores) for f0, _ in pairs[:3]]
-    assert len(set(counts)) == 3 and min(counts) > 20, counts  # the packing has segments to cut
+    assert len(set(counts)) > 1 and min(counts) > 20, counts  # segments of different lengths
     for a, b in zip(packed, single):
         assert a.shape == b.shape and a[-1, -1] == 0
         torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
