@@ -374,6 +374,20 @@ def crop_batch():
     return make_motorcycle_batch()  # two 128x256 Motorcycle crops, the cache test's
 
 
+def fixed_student_loss_change(
+    reference: dict, other: dict, batch: dict, digits: int
+) -> dict[str, float]:
+    """Relative change of each ICG loss of one fixed (seeded, random) student when the
+    teacher's outputs ``reference`` are replaced by ``other`` on ``batch``."""
+    torch.manual_seed(0)
+    heads = ICGHeads(feature_channels=32)
+    feats = torch.randn(2, 32, 32, 64), torch.randn(2, 32, 32, 64)
+    with torch.no_grad():
+        on_reference, _ = heads(*feats, reference, batch)
+        on_other, _ = heads(*feats, other, batch)
+    return {k: round(float(on_other[k] / on_reference[k] - 1), digits) for k in on_reference}
+
+
 # Measured on the two crops, K = 512 (README, "Speed"): (resize, keypoints of the resized teacher
 # / of the full one, share of its keypoints within 1 px of a full one, interest-map IoU).
 REDUCED_TEACHER = {0.75: (0.61, 0.77, 0.35), 0.5: (0.29, 0.31, 0.12)}
@@ -398,13 +412,7 @@ def test_reduced_resolution_teacher_against_the_full_one_on_crops(resize, crop_b
         inter += float((m_full & m_reduced).sum())
         union += float((m_full | m_reduced).sum())
     within, iou = float(torch.stack(near).mean()), inter / union
-    torch.manual_seed(0)
-    heads = ICGHeads(feature_channels=32)
-    feats = torch.randn(2, 32, 32, 64), torch.randn(2, 32, 32, 64)
-    with torch.no_grad():
-        on_full, _ = heads(*feats, full, crop_batch)
-        on_reduced, _ = heads(*feats, reduced, crop_batch)
-    change = {k: round(float(on_reduced[k] / on_full[k] - 1), 3) for k in on_full}
+    change = fixed_student_loss_change(full, reduced, crop_batch, digits=3)
     figures = f"keypoints x{kept:.2f}, within 1 px {within:.2f}, IoU {iou:.2f}, {change}"
     print(f"resize {resize}: {figures}")  # noqa: T201
     expected = REDUCED_TEACHER[resize]
@@ -432,13 +440,7 @@ def test_bf16_matcher_against_the_float32_one_on_crops(crop_batch):
         same_best.append((a[:-1].argmax(1) == b[:-1].argmax(1)).float().mean())
     largest = max(float(d.max()) for d in difference)
     mean = float(torch.cat([d.flatten() for d in difference]).mean())
-    torch.manual_seed(0)
-    heads = ICGHeads(feature_channels=32)
-    feats = torch.randn(2, 32, 32, 64), torch.randn(2, 32, 32, 64)
-    with torch.no_grad():
-        on_full, _ = heads(*feats, full, crop_batch)
-        on_bf16, _ = heads(*feats, bf16, crop_batch)
-    change = {k: round(float(on_bf16[k] / on_full[k] - 1), 4) for k in on_full}
+    change = fixed_student_loss_change(full, bf16, crop_batch, digits=4)
     same = float(torch.stack(same_best).mean())
     print(f"bf16 matcher: max {largest:.3f}, mean {mean:.2e}, same best {same:.3f}, {change}")  # noqa: T201
     assert change["intra"] == 0 and change["cross_hard"] == 0

@@ -72,6 +72,14 @@ def build_lightglue(
     return matcher
 
 
+def probabilities(log_assignment: Tensor) -> Tensor:
+    """LightGlue's ``[m+1,n+1]`` log-assignment as probabilities, 0 in the dustbin corner
+    (LightGlue leaves log 0 = 0 there: the corner is no probability)."""
+    probs = log_assignment.exp()
+    probs[-1, -1] = 0.0
+    return probs
+
+
 class LightGlueTeacher(Teacher):
     """A detector (set by the subclass) followed by LightGlue, the pairs of a batch together.
 
@@ -114,10 +122,7 @@ class LightGlueTeacher(Teacher):
             image_size,
             layers_bf16=self.matcher_precision == "bf16-mixed",
         )
-        probs = [log.exp() for log in logs]
-        for p in probs:
-            p[-1, -1] = 0.0  # kornia leaves log 0 = 0 there: the corner is no probability
-        return probs
+        return [probabilities(log) for log in logs]
 
     def match(self, feats0: LocalFeatures, feats1: LocalFeatures, size: tuple[int, int]) -> Tensor:
         """``exp`` of LightGlue's log-assignment ``[m+1,n+1]`` for one pair, by kornia's
@@ -131,9 +136,7 @@ class LightGlueTeacher(Teacher):
             }
             for name, f in (("image0", feats0), ("image1", feats1))
         }
-        probs = self.matcher(data)["log_assignment"][0].exp()
-        probs[-1, -1] = 0.0  # kornia leaves log 0 = 0 there: the corner is no probability
-        return probs
+        return probabilities(self.matcher(data)["log_assignment"][0])
 
 
 class AlikedLightGlue(LightGlueTeacher):
