@@ -28,6 +28,7 @@ from icg_lightning.teachers import (
     teacher_size,
 )
 from icg_lightning.teachers.aliked_dense import aliked_branches, aliked_dense_maps
+from icg_lightning.teachers.aliked_keypoints import dkd_keypoints
 from icg_lightning.teachers.aliked_sparse import sparse_descriptors
 from icg_lightning.teachers.superglue import log_optimal_transport
 from icg_lightning.teachers.superpoint import superpoint_nms
@@ -279,6 +280,35 @@ def test_aliked_detect_equals_kornias_forward(aliked, motorcycle, size):
     assert counts[0] > 50 and counts[1] > 50 and counts[2] < 20, counts  # texture, blank
 
 
+@pytest.mark.parametrize("mode", ["aliked", "top_k", "radius_3"])
+def test_dkd_keypoints_equal_kornias_dkd(aliked, motorcycle, mode):
+    """``dkd_keypoints`` (the sub-pixel step on the keypoints' windows only) against kornia's
+    ``DKD.forward``: the same keypoints and scores, bit for bit, for ALIKED's own DKD
+    (threshold mode), a top-K one and one of radius 3, on Motorcycle crops and a blank image."""
+    from kornia.feature.aliked.aliked import DKD
+
+    dkd = {
+        "aliked": aliked.detector.dkd,
+        "top_k": DKD(radius=2, top_k=40),
+        "radius_3": DKD(radius=3, top_k=0, scores_th=0.2, n_limit=300),
+    }[mode]
+    left, right, _ = motorcycle
+    images = torch.cat([left[..., 100:201, 200:350], right[..., 150:251, 300:450]])
+    images = torch.cat([images, torch.full_like(images[:1], 0.5)])
+    with torch.no_grad():
+        _, score_map = aliked_branches(aliked.detector, images)
+        keypoints, scores = dkd_keypoints(dkd, score_map)
+        their_keypoints, their_scores, _ = dkd(score_map)
+    counts = [len(k) for k in keypoints]
+    assert counts == [len(k) for k in their_keypoints] and min(counts[:2]) > 30, counts
+    for ours, theirs in zip(keypoints + scores, list(their_keypoints) + list(their_scores)):
+        assert torch.equal(ours, theirs)
+    # the sub-pixel step moved the keypoints off the pixels (it is not skipped)
+    wh = torch.tensor([149.0, 100.0])
+    pixels = (keypoints[0] + 1) / 2 * wh
+    assert (pixels - pixels.round()).abs().max() > 0.1
+
+
 def test_sparse_descriptors_equal_sddh_on_the_dense_map(aliked, motorcycle):
     """``aliked_sparse`` (the feature map computed only at the pixels the head reads) against
     kornia's ``SDDH`` on the dense map: DKD's keypoints on a padded Motorcycle crop, and on a
@@ -319,7 +349,12 @@ def test_packed_lightglue_equals_kornias_forward_per_pair(name, request, motorcy
     """``match_pairs`` (the pairs packed, ``lightglue_packed``) against kornia's
     ``LightGlue.forward`` on each pair alone, for both teachers whose weights ship in the
     wheel: three Motorcycle pairs whose keypoint counts differ, and one whose left image has a
-    single keypoint."""
+    single keypoint.
+
+    Both float32 results are also compared with kornia's forward in float64: the packed one
+    sums in other orders and folds two layers into the next, so it may differ from kornia's
+    float32 result by as much as kornia's float32 result differs from the exact one (1.3e-5 on
+    the ALIKED pairs), not more than twice that."""
     teacher = request.getfixturevalue(name)
     left, right, _ = motorcycle
     crops = [(100, 200), (250, 350), (40, 420)]
@@ -334,12 +369,84 @@ def test_packed_lightglue_equals_kornias_forward_per_pair(name, request, motorcy
         pairs = [(feats[i], feats[3 + i]) for i in range(3)] + [(one, feats[4])]
         packed = teacher.match_pairs(pairs, (96, 160))
         single = [teacher.match(f0, f1, (96, 160)) for f0, f1 in pairs]
+        exact = float64_lightglue(teacher.matcher, pairs, (96, 160))
     counts = [len(f0.scores) for f0, _ in pairs[:3]]
     assert len(set(counts)) > 1 and min(counts) > 20, counts  # segments of different lengths
     for a, b in zip(packed, single):
         assert a.shape == b.shape and a[-1, -1] == 0
-        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+        torch.testing.assert_close(a, b, atol=5e-5, rtol=0)
     assert packed[3].shape[0] == 2
+    error_packed = max((a.double() - e).abs().max().item() for a, e in zip(packed, exact))
+    error_kornia = max((b.double() - e).abs().max().item() for b, e in zip(single, exact))
+    assert 0 < error_kornia < 5e-5 and error_packed <= 2 * error_kornia, (
+        error_packed,
+        error_kornia,
+    )
+
+
+def float64_lightglue(matcher, pairs, size):
+    """kornia's ``LightGlue.forward`` of each pair in float64 (a copy of ``matcher``): the
+    reference for float32 rounding. Probabilities ``[m+1,n+1]``, 0 in the dustbin corner."""
+    import copy
+
+    from icg_lightning.teachers.lightglue import probabilities
+
+    exact = copy.deepcopy(matcher).double()
+    image_size = torch.tensor([[size[1], size[0]]], dtype=torch.float64)
+    out = []
+    for pair in pairs:
+        data = {
+            name: {
+                "keypoints": f.keypoints.double()[None],
+                "descriptors": f.descriptors.double()[None],
+                "image_size": image_size,
+            }
+            for name, f in zip(("image0", "image1"), pair)
+        }
+        out.append(probabilities(exact(data)["log_assignment"][0]))
+    return out
+
+
+def test_derived_weights_are_remade_when_their_layers_change():
+    """``teachers.derived`` keeps a derived weight until a source parameter changes in place
+    (``load_state_dict`` copies into it) or is replaced (``.double()``, ``.to``)."""
+    from icg_lightning.teachers.derived import derived
+
+    layer, calls = torch.nn.Linear(3, 2), []
+
+    def doubled(source):
+        calls.append(1)
+        return (source.weight * 2,)
+
+    first, again = derived(layer, doubled, layer)[0], derived(layer, doubled, layer)[0]
+    assert again is first and len(calls) == 1
+    layer.load_state_dict({"weight": torch.ones(2, 3), "bias": torch.zeros(2)})
+    assert torch.equal(derived(layer, doubled, layer)[0], torch.full((2, 3), 2.0))
+    layer.double()
+    assert derived(layer, doubled, layer)[0].dtype == torch.float64 and len(calls) == 3
+    assert first.requires_grad is False  # made without autograd
+
+
+def test_packed_lightglue_follows_a_changed_matcher(aliked, motorcycle):
+    """After one of the matcher's weights is changed in place, the packed LightGlue (whose folded
+    and reordered weights are derived from it) still equals kornia's forward of the changed
+    matcher, and differs from its own result before the change."""
+    import copy
+
+    teacher = copy.deepcopy(aliked)
+    left, right, _ = motorcycle
+    images = torch.cat([left[..., 100:196, 200:360], right[..., 100:196, 180:340]])
+    with torch.no_grad():
+        f0, f1 = teacher.detect(images)
+        before = teacher.match_pairs([(f0, f1)], (96, 160))[0]
+        block = teacher.matcher.transformers[0]
+        block.self_attn.out_proj.weight.mul_(1.5)  # folded into the FFN
+        block.self_attn.Wqkv.bias.add_(0.1)  # reordered
+        block.cross_attn.to_v.weight.mul_(0.5)  # stacked with to_qk
+        after = teacher.match_pairs([(f0, f1)], (96, 160))[0]
+        theirs = teacher.match(f0, f1, (96, 160))
+    torch.testing.assert_close(after, theirs, atol=5e-5, rtol=0)
+    assert (after - before).abs().max() > 1e-2
 
 
 def test_packed_lightglue_refuses_pruning(aliked):

@@ -47,6 +47,8 @@ ALIKED's, restated here; the padding to multiples of 32 is kornia's own ``InputP
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 import torch.nn.functional as F
 from kornia.feature.aliked.aliked import InputPadder
@@ -120,8 +122,11 @@ class AlikedBranches:
 
         Each upsampled value is computed as ``F.interpolate`` does on the CPU (source position
         ``dst * (in - 1) / (out - 1)`` in float32, the lower neighbour by truncation, the upper
-        one clamped to the map, weights ``1 - l`` and ``l``, here as ``torch.lerp``), so it
-        equals the dense map's value up to rounding.
+        one clamped to the map, weights ``1 - l`` and ``l`` on each axis), so it equals the
+        dense map's value up to rounding. The four neighbours' products of weights form one
+        sparse matrix per branch (``_sparse_rows``): on the bench's batch (39,460 distinct
+        pixels) the descriptor head took 24 against 26 ms with four gathers and three
+        ``torch.lerp`` per branch.
         """
         values, inverse = self.distinct_at(index)
         return values[inverse]
@@ -145,15 +150,28 @@ class AlikedBranches:
             r0, r1, lr = _source_pixels(row, h, self.padded_size[0])
             c0, c1, lc = _source_pixels(col, w, self.padded_size[1])
             rows0, rows1 = (first + r0) * w, (first + r1) * w
-            # index_select: faster than advanced indexing on the CPU (measured)
-            top = torch.lerp(
-                pixels.index_select(0, rows0 + c0), pixels.index_select(0, rows0 + c1), lc
-            )
-            bottom = torch.lerp(
-                pixels.index_select(0, rows1 + c0), pixels.index_select(0, rows1 + c1), lc
-            )
-            parts.append(torch.lerp(top, bottom, lr))
+            # The 4 neighbours' weights as one sparse [P, B*h*w] matrix (4 entries a row) times
+            # the map: one pass over the output instead of 4 gathers and 3 interpolations.
+            columns = torch.stack([rows0 + c0, rows0 + c1, rows1 + c0, rows1 + c1], 1)
+            lr, lc = lr[:, 0], lc[:, 0]
+            weights = torch.stack([(1 - lr) * (1 - lc), (1 - lr) * lc, lr * (1 - lc), lr * lc], 1)
+            parts.append(_sparse_rows(columns, weights, len(pixels)) @ pixels)
         return F.normalize(torch.cat(parts, dim=1), p=2.0, dim=1), inverse
+
+
+def _sparse_rows(columns: Tensor, weights: Tensor, width: int) -> Tensor:
+    """The sparse ``[P, width]`` CSR matrix whose row ``p`` holds ``weights[p]`` at
+    ``columns[p]`` (``[P, k]`` each, the same number of entries in every row)."""
+    rows, k = columns.shape
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        return torch.sparse_csr_tensor(
+            torch.arange(0, rows * k + 1, k, device=columns.device),
+            columns.flatten(),
+            weights.flatten(),
+            size=(rows, width),
+            check_invariants=False,  # in range by construction; CSR allows unsorted columns
+        )
 
 
 def _source_pixels(dst: Tensor, size_in: int, size_out: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -198,7 +216,9 @@ def aliked_branches(
     # (1) the first 1x1 layer of the score head, applied per branch before the upsampling
     first, *rest = detector.score_head
     weights = first.weight.split([y.shape[1] for y in ys], dim=1)
-    logits = sum(branches.upsample(F.conv2d(y, w)) for y, w in zip(ys, weights))
+    logits = F.conv2d(ys[0], weights[0])  # the first branch is at the padded size
+    for y, w in zip(ys[1:], weights[1:]):
+        logits.add_(branches.upsample(F.conv2d(y, w)))  # in place: the same sums as ``sum``
     if first.bias is not None:  # ALIKED's has none; a bias would pass through the upsampling
         logits = logits + first.bias.view(-1, 1, 1)
     for layer in rest:

@@ -16,8 +16,9 @@ loss (paper, eq. 2) renormalises each row and column itself, so the raw probabil
 kornia's LightGlue cannot mask the last assignment layer, so it would run a batch one pair at a
 time on its real keypoints. The teacher runs the pairs of a batch together instead, with
 ``lightglue_packed`` (the same network on the keypoints of all images packed along one axis: the
-same result per pair up to rounding, 0.123 s against 0.180 s for the 4 pairs of the bench's
-batch on 2 CPU threads); the base class pads the result to ``K``.
+same result per pair up to rounding; 0.123 s against 0.180 s for the 4 pairs of the bench's
+batch on 2 CPU threads, and 0.104-0.106 s with its rewrites of the layers' linear algebra); the
+base class pads the result to ``K``.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from kornia.feature.disk.detector import heatmap_to_keypoints
 from torch import Tensor
 
 from .aliked_dense import aliked_branches
+from .aliked_keypoints import dkd_keypoints
 from .aliked_sparse import sparse_descriptors
 from .base import LocalFeatures, Teacher
 from .lightglue_packed import packed_log_assignments
@@ -205,14 +207,17 @@ class AlikedLightGlue(LightGlueTeacher):
         pixels. Doing them here keeps the score map for the interest map, computes it with less
         memory traffic (``aliked_branches``) and lets the descriptor head read the feature map
         only at the pixels it samples (``sparse_descriptors``), so the dense 128-channel map is
-        never built. The same values up to rounding; for the 8 views of 128x256 of the bench on
-        2 CPU threads, kornia's forward took 0.191 s, this 0.164 s with the dense map (rewrites
-        1 and 2 of ``aliked_dense``) and 0.112 s now (0.140 s with the dense map, in the same
-        run).
+        never built; DKD's sub-pixel step reads only the keypoints' windows
+        (``dkd_keypoints``: the same keypoints and scores bit for bit). The same values up to
+        rounding; for the 8 views of 128x256 of the bench on 2 CPU threads, kornia's forward
+        took 0.191 s, this 0.164 s with the dense map (rewrites 1 and 2 of ``aliked_dense``),
+        0.112 s with the sparse descriptor head (0.140 s with the dense map, in the same run).
+        ``dkd_keypoints`` took 4.1 against DKD's 8.9 ms, and the sparse bilinear rows of
+        ``AlikedBranches.distinct_at`` 24 against 26 ms for the descriptor head.
         """
         height, width = images.shape[-2:]
         branches, score_map = aliked_branches(self.detector, images)
-        keypoints, scores, _ = self.detector.dkd(score_map)
+        keypoints, scores = dkd_keypoints(self.detector.dkd, score_map)
         descriptors = sparse_descriptors(self.detector.desc_head, branches, keypoints)
         to_pixels = images.new_tensor([width - 1, height - 1]) / 2.0
         interest = self.interest_maps(score_map)

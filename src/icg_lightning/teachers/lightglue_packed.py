@@ -18,6 +18,23 @@ is needed and the result is each pair's own, the same as ``LightGlue.forward`` u
 (a matrix product over more rows may sum in another order): ``tests/test_teachers.py`` checks
 it on Motorcycle crops and on an image with one keypoint.
 
+Three rewrites of the layers' linear algebra, each the same function summed in another order:
+
+- the attention output's projection (``out_proj`` / ``to_out``) is folded into the FFN's first
+  layer, which reads it next (``_feed_forward``): 18 fewer ``[T,256]x[256,256]`` products;
+- ``Wqkv``'s rows are reordered so that the queries and keys come out as two blocks, rotated
+  together by one call of kornia's ``apply_cached_rotary_emb``;
+- the cross block's ``to_qk`` and ``to_v`` run as one layer (the 9 layers' 81 linear layers
+  become 54 calls).
+
+The derived weights are made once and remade when the matcher's parameters change
+(``teachers.derived``). On the bench's batch (4 pairs, 784-821 keypoints in all, 2 CPU threads)
+the 4 pairs took 0.104-0.106 s against 0.112-0.115 s before them (two processes, each
+timing both in turn, medians of 20 calls). The result moves by rounding only: on the test's
+Motorcycle pairs it is 1.6e-5 from kornia's forward in float64, kornia's own float32 result
+1.3e-5 (``tests/test_teachers.py`` compares both with float64); on two bench batches
+1.7e-5 and 2.2e-5 against kornia's 2.4e-5 and 1.6e-5.
+
 Only the configuration the teacher builds is supported (``build_lightglue``): no early
 stopping, no point pruning (both are per-pair decisions that would reorder the computation),
 and keypoints without scales, orientations or LAFs; anything else raises.
@@ -28,13 +45,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from kornia.feature.lightglue import (
     LightGlue,
     apply_cached_rotary_emb,
     normalize_keypoints,
     sigmoid_log_double_softmax,
 )
-from torch import Tensor
+from torch import Tensor, nn
+
+from .derived import derived
 
 __all__ = ["packed_log_assignments"]
 
@@ -115,25 +135,66 @@ def packed_log_assignments(
 
 def _self_block(block, x: Tensor, encoding: Tensor, segment: list[slice]) -> Tensor:
     """kornia's ``SelfBlock.forward`` on packed tokens ``x`` ``[1,T,D]``, attention per image."""
-    qkv = block.Wqkv(x).unflatten(-1, (block.num_heads, -1, 3)).transpose(1, 2)
-    q, k, v = qkv[..., 0], qkv[..., 1], qkv[..., 2]  # [1,H,T,head_dim]
-    q = apply_cached_rotary_emb(encoding, q)
-    k = apply_cached_rotary_emb(encoding, k)
+    weight, bias = derived(block.Wqkv, _grouped_qkv, block.Wqkv)
+    qkv = F.linear(x, weight, bias).unflatten(-1, (3, block.num_heads, -1)).permute(2, 0, 3, 1, 4)
+    q, k = apply_cached_rotary_emb(encoding, qkv[:2])  # q and k rotated together
+    v = qkv[2]  # each [1,H,T,head_dim]
     context = torch.cat(
         [block.inner_attn(q[:, :, s], k[:, :, s], v[:, :, s]) for s in segment], dim=2
     )
-    message = block.out_proj(context.transpose(1, 2).flatten(start_dim=-2))
-    return x + block.ffn(torch.cat([x, message], -1))
+    return x + _feed_forward(block.ffn, block.out_proj, x, context)
 
 
 def _cross_block(block, x: Tensor, segment: list[slice], pairs: int) -> Tensor:
     """kornia's ``CrossBlock.forward`` on packed tokens, attention within each pair."""
-    qk = block.to_qk(x).unflatten(-1, (block.heads, -1)).transpose(1, 2)  # [1,H,T,head_dim]
-    v = block.to_v(x).unflatten(-1, (block.heads, -1)).transpose(1, 2)
+    weight, bias = derived(block.to_qk, _stacked_qk_v, block.to_qk, block.to_v)
+    qk, v = F.linear(x, weight, bias).unflatten(-1, (2, block.heads, -1)).unbind(-3)
+    qk, v = qk.transpose(1, 2), v.transpose(1, 2)  # [1,H,T,head_dim]
     messages: list[Tensor] = [qk] * (2 * pairs)  # placeholders, every one is replaced
     for p in range(pairs):
         s0, s1 = segment[p], segment[pairs + p]
         messages[p] = block.inner_attn(qk[:, :, s0], qk[:, :, s1], v[:, :, s1])
         messages[pairs + p] = block.inner_attn(qk[:, :, s1], qk[:, :, s0], v[:, :, s0])
-    message = block.to_out(torch.cat(messages, dim=2).transpose(1, 2).flatten(start_dim=-2))
-    return x + block.ffn(torch.cat([x, message], -1))
+    return x + _feed_forward(block.ffn, block.to_out, x, torch.cat(messages, dim=2))
+
+
+def _feed_forward(ffn: nn.Sequential, merge: nn.Linear, x: Tensor, context: Tensor) -> Tensor:
+    """``ffn(cat([x, merge(message)]))`` of a LightGlue block, with ``merge`` folded into the
+    FFN's first layer.
+
+    ``merge`` (``out_proj`` / ``to_out``) is linear and followed by the FFN's first linear layer,
+    so ``W [x; W_o c + b_o] + b = [W_x, W_m W_o] [x; c] + (b + W_m b_o)``: one ``[T,512]x[512,512]``
+    product instead of that and a ``[T,256]x[256,256]`` one. The same function, summed in
+    another order. ``context`` is the attention output ``[1,H,T,head_dim]`` before ``merge``.
+    """
+    weight, bias = derived(ffn[0], _merged_ffn_input, ffn[0], merge)
+    joined = torch.cat([x, context.transpose(1, 2).flatten(start_dim=-2)], -1)
+    hidden = F.linear(joined, weight, bias)
+    for layer in ffn[1:]:
+        hidden = layer(hidden)
+    return hidden
+
+
+def _merged_ffn_input(first: nn.Linear, merge: nn.Linear) -> tuple[Tensor, Tensor]:
+    """``[W_x, W_m W_o]`` and ``b + W_m b_o`` (``_feed_forward``)."""
+    w_x, w_m = first.weight.split([first.in_features - merge.out_features, merge.out_features], 1)
+    # the products in float64, so that each folded weight is the rounding of its exact value
+    w_m = w_m.double()
+    folded = (w_m @ merge.weight.double()).to(w_x.dtype)
+    return torch.cat([w_x, folded], 1), (first.bias.double() + w_m @ merge.bias.double()).to(
+        first.bias.dtype
+    )
+
+
+def _grouped_qkv(wqkv: nn.Linear) -> tuple[Tensor, Tensor]:
+    """``Wqkv``'s output rows reordered from (head, channel, q/k/v) to (q/k/v, head, channel):
+    the same values, with the queries and the keys each one contiguous block (a permutation of
+    rows, so every output is the same dot product as before)."""
+    order = torch.arange(wqkv.out_features, device=wqkv.weight.device)
+    order = order.view(-1, 3).t().reshape(-1)  # new row i*D + j reads old row 3*j + i
+    return wqkv.weight[order], wqkv.bias[order]
+
+
+def _stacked_qk_v(to_qk: nn.Linear, to_v: nn.Linear) -> tuple[Tensor, Tensor]:
+    """The cross block's two projections of the same tokens as one layer."""
+    return torch.cat([to_qk.weight, to_v.weight]), torch.cat([to_qk.bias, to_v.bias])

@@ -1,0 +1,41 @@
+"""Weights derived from a frozen teacher's layers, made once and remade when the layers change.
+
+The teacher's fast paths fold some layers into others (a BatchNorm into its convolution, a
+linear layer into the next one) or reorder their rows. Those derived weights are made on the
+first call and kept, keyed by the layer that owns them (weakly: they go with the teacher), and
+made again when one of the source parameters is replaced or changed in place: ``load_state_dict``
+copies into the parameters (their version counters move), ``.to`` or ``.double()`` replaces them
+(their storage changes).
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections.abc import Callable
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["derived"]
+
+_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _stamp(tensors: list[Tensor]) -> tuple:
+    return tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
+
+
+def derived(
+    owner: nn.Module, build: Callable[..., tuple[Tensor, ...]], *layers: nn.Module
+) -> tuple[Tensor, ...]:
+    """``build(*layers)``, computed without autograd and kept for ``owner`` until a parameter or
+    buffer of ``layers`` changes. ``build`` must depend on nothing else (one ``build`` per
+    ``owner``)."""
+    sources = [t for layer in layers for t in (*layer.parameters(), *layer.buffers())]
+    stamp = _stamp(sources)
+    cached = _CACHE.get(owner)
+    if cached is None or cached[0] != stamp:
+        with torch.no_grad():
+            cached = (stamp, build(*layers))
+        _CACHE[owner] = cached
+    return cached[1]
