@@ -142,6 +142,44 @@ def test_sinkhorn_potentials_equal_the_autograd_unrolled_iterations(monkeypatch)
     assert grad[2].abs().max() == 0  # no right keypoint: every left one is in the dustbin
 
 
+def test_logsumexp_equals_torchs_on_masked_scores():
+    """``assignment.logsumexp`` (exponentials clamped where they underflow, which PyTorch's
+    CPU ``exp`` computes slowly) against ``torch.logsumexp`` on scores masked with ``_FILL``
+    and a slice of ``-inf``: the same values bit for bit, gradients within rounding, and 0
+    gradient on the clamped entries; ``exp_floored`` is ``exp`` wherever that is a normal float."""
+    from icg_lightning.icg.assignment import _FILL, exp_floor, exp_floored, logsumexp
+
+    torch.manual_seed(0)
+    x = 5 * torch.randn(3, 7, 9)
+    x[0, 5:] = _FILL
+    x[1, :, 6:] = _FILL
+    x[2, :, 3] = -30.0 - 100 * torch.rand(7)  # ordinary entries whose exp underflows
+    inf = x.clone()
+    inf[2, 4] = float("-inf")
+    for dim in (1, 2):
+        for keepdim in (False, True):
+            ours = logsumexp(inf, dim, keepdim)
+            assert torch.equal(ours, torch.logsumexp(inf, dim, keepdim)), (dim, keepdim)
+    assert logsumexp(inf, 2)[2, 4] == float("-inf")
+    for dim in (1, 2):
+        # the reference in float64: in float32, torch's gradient of an all-masked slice reads
+        # exp(x - lse) with lse near -1e4, rounded to 1e-3, off by 4e-4 relative
+        leaf, ref = x.clone().requires_grad_(), x.double().requires_grad_()
+        weights = torch.randn(3, 9 if dim == 1 else 7)
+        (logsumexp(leaf, dim) * weights).sum().backward()
+        (torch.logsumexp(ref, dim) * weights.double()).sum().backward()
+        torch.testing.assert_close(leaf.grad, ref.grad.float(), rtol=0, atol=1e-6)
+        # masked entries next to real ones in their slice: 0, not exp(-1e4) computed slowly
+        masked = leaf.grad[0, 5:] if dim == 1 else leaf.grad[1, :, 6:]
+        assert masked.abs().max() == 0
+    floor = exp_floor(torch.float32)
+    assert -87.0 < floor < -86.0 and torch.finfo(torch.float32).tiny < math.exp(floor)
+    values = torch.tensor([0.0, -10.0, -86.0, -87.0, -200.0, _FILL, float("-inf")])
+    expected = torch.tensor([1.0, math.exp(-10.0), math.exp(-86.0), 0, 0, 0, 0])
+    expected[3:] = math.exp(floor)
+    torch.testing.assert_close(exp_floored(values.clone()), expected, rtol=1e-5, atol=0)
+
+
 def test_dual_softmax_hand_computed():
     # m = 1, n = 1, score s = ln 2, bin score 0: row softmax over [2, 1] / 3, same for column.
     scores = torch.tensor([[[torch.log(torch.tensor(2.0))]]])

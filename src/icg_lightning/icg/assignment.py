@@ -25,6 +25,7 @@ losses compare these log-probabilities with the teacher's float32 ones.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 
 import torch
@@ -46,6 +47,43 @@ __all__ = [
 _FILL = -1.0e4
 
 _HALF_TYPES = (torch.float16, torch.bfloat16)
+
+
+def exp_floor(dtype: torch.dtype) -> float:
+    """The smallest argument whose ``exp`` is still a normal float of ``dtype``, plus 1
+    (-86.3 in float32): ``exp_floored`` and ``logsumexp`` clamp at it.
+
+    Why: on the CPU, PyTorch's ``exp`` of an argument whose result underflows (every masked
+    ``_FILL`` entry, and ``-inf``) takes a slow path, with or without flushing denormals: on 2
+    threads, an ``exp_`` of a ``[4, 145, 149]`` matrix of such values took 450-1500 us against
+    18 us for ordinary ones, and ``torch.logsumexp`` of the default batch's padded couplings
+    116-173 us against 64-70 us for ``logsumexp`` here. The clamped terms are below 3.2e-38
+    either way, nothing next to the 1 that the largest term of each sum contributes.
+    """
+    return math.log(torch.finfo(dtype).tiny) + 1.0
+
+
+def exp_floored(x: Tensor) -> Tensor:
+    """``x.exp_()`` in place, with ``x`` first clamped at ``exp_floor`` (no autograd)."""
+    return x.clamp_min_(exp_floor(x.dtype)).exp_()
+
+
+def logsumexp(x: Tensor, dim: int, keepdim: bool = False) -> Tensor:
+    """``torch.logsumexp(x, dim)`` with each ``exp`` argument clamped at ``exp_floor``.
+
+    The same steps as PyTorch's CPU ``logsumexp`` (the maximum, with an infinite one replaced
+    by 0; the shifted exponentials summed; their log plus the maximum), so the values are the
+    same bit for bit unless some sum of clamped terms reaches the rounding of the largest term
+    (it cannot: that takes 10^30 of them). Its gradient is the softmax of ``x``, through the
+    exponentials (the maximum is detached, as its two paths cancel), 0 for clamped entries.
+    A slice of only ``-inf`` gives ``-inf``, as PyTorch's does.
+    """
+    top = x.amax(dim, keepdim=True).detach()
+    empty = top == float("-inf")
+    top = torch.where(top.isinf(), 0.0, top)
+    shifted = (x - top).clamp_min(exp_floor(x.dtype))
+    out = shifted.exp().sum(dim, keepdim=True).log().add(top).masked_fill(empty, float("-inf"))
+    return out if keepdim else out.squeeze(dim)
 
 
 def full_precision(x: Tensor) -> Tensor:
@@ -172,9 +210,9 @@ class SinkhornPotentials(torch.autograd.Function):
         u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)
         history: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []  # (u_t, v_t, row, col)
         for _ in range(iters):
-            row = torch.logsumexp(couplings + v[:, None, :], dim=2)
+            row = logsumexp(couplings + v[:, None, :], dim=2)
             u = log_mu - row
-            col = torch.logsumexp(couplings + u[:, :, None], dim=1)
+            col = logsumexp(couplings + u[:, :, None], dim=1)
             v = log_nu - col
             history.append((u, v, row, col))
         ctx.iters = iters
@@ -201,7 +239,7 @@ class SinkhornPotentials(torch.autograd.Function):
             if need_nu:
                 grad_nu += dv
             w = torch.add(couplings, us[t][:, :, None], out=work)
-            w.sub_(col_lse[t][:, None, :]).exp_().mul_(dv[:, None, :])
+            exp_floored(w.sub_(col_lse[t][:, None, :])).mul_(dv[:, None, :])
             grad_c -= w
             du -= w.sum(2)
             # u_t = log_mu - LSE_j(C + v_{t-1}): the row softmax of C + v_{t-1}, weighted by du.
@@ -211,7 +249,7 @@ class SinkhornPotentials(torch.autograd.Function):
                 w = torch.add(couplings, vs[t - 1][:, None, :], out=work)
             else:
                 w = work.copy_(couplings)
-            w.sub_(row_lse[t][:, :, None]).exp_().mul_(du[:, :, None])
+            exp_floored(w.sub_(row_lse[t][:, :, None])).mul_(du[:, :, None])
             grad_c -= w
             dv = -w.sum(1)
             du = torch.zeros_like(du)  # u_{t-1} reaches the output only through v_{t-1}

@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .assignment import _FILL, in_float32, pair_mask
+from .assignment import _FILL, in_float32, logsumexp, pair_mask
 
 __all__ = ["cross_hard_loss", "cross_soft_loss", "match_precision_recall", "mutual_matches"]
 
@@ -51,7 +51,7 @@ def cross_soft_loss(
 
     def kl(dim: int) -> Tensor:
         p = ref / ref.sum(dim, keepdim=True).clamp(min=eps)
-        log_q = safe_log - torch.logsumexp(safe_log, dim=dim, keepdim=True)
+        log_q = safe_log - logsumexp(safe_log, dim=dim, keepdim=True)
         terms = torch.xlogy(p, p) - p * torch.where(valid, log_q, 0.0)
         return terms.sum(dim)  # [B, N+1] for columns (dim 1), [B, K+1] for rows (dim 2)
 
