@@ -161,7 +161,9 @@ class AlikedBranches:
 
 def _sparse_rows(columns: Tensor, weights: Tensor, width: int) -> Tensor:
     """The sparse ``[P, width]`` CSR matrix whose row ``p`` holds ``weights[p]`` at
-    ``columns[p]`` (``[P, k]`` each, the same number of entries in every row)."""
+    ``columns[p]`` (``[P, k]`` each, the same number of entries in every row, the columns of a
+    row in order; a column repeated at the map's edge adds up, as the tests' border pixels
+    check)."""
     rows, k = columns.shape
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
@@ -170,7 +172,7 @@ def _sparse_rows(columns: Tensor, weights: Tensor, width: int) -> Tensor:
             columns.flatten(),
             weights.flatten(),
             size=(rows, width),
-            check_invariants=False,  # in range by construction; CSR allows unsorted columns
+            check_invariants=False,  # in range and in order by construction
         )
 
 
