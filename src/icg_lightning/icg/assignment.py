@@ -64,8 +64,11 @@ def exp_floor(dtype: torch.dtype) -> float:
 
 
 def exp_floored(x: Tensor) -> Tensor:
-    """``x.exp_()`` in place, with ``x`` first clamped at ``exp_floor`` (no autograd)."""
-    return x.clamp_min_(exp_floor(x.dtype)).exp_()
+    """``x.exp_()`` in place, with ``x`` first clamped at ``exp_floor`` on the CPU (no
+    autograd). Other devices have no such slow path: there it is ``exp_`` alone."""
+    if x.device.type == "cpu":
+        x.clamp_min_(exp_floor(x.dtype))
+    return x.exp_()
 
 
 def logsumexp(x: Tensor, dim: int, keepdim: bool = False) -> Tensor:
@@ -76,8 +79,11 @@ def logsumexp(x: Tensor, dim: int, keepdim: bool = False) -> Tensor:
     same bit for bit unless some sum of clamped terms reaches the rounding of the largest term
     (it cannot: that takes 10^30 of them). Its gradient is the softmax of ``x``, through the
     exponentials (the maximum is detached, as its two paths cancel), 0 for clamped entries.
-    A slice of only ``-inf`` gives ``-inf``, as PyTorch's does.
+    A slice of only ``-inf`` gives ``-inf``, as PyTorch's does. Off the CPU it is
+    ``torch.logsumexp`` itself (one fused kernel, no slow path there).
     """
+    if x.device.type != "cpu":
+        return torch.logsumexp(x, dim, keepdim)
     top = x.amax(dim, keepdim=True).detach()
     empty = top == float("-inf")
     top = torch.where(top.isinf(), 0.0, top)
