@@ -293,7 +293,7 @@ def test_keep_freed_memory_reuses_the_pages_a_step_freed():
     assert int(after) < int(before), after  # 8 steps; measured 0 to 16,385
 
 
-def test_the_recordsteacher_summary_names_what_makes_another_teacher():
+def test_teacher_summary_names_what_makes_another_teacher():
     base = {"target": "icg_lightning.teachers.AlikedLightGlue", "max_keypoints": 512}
     assert teacher_summary(base) == "AlikedLightGlue at K = 512"
     assert teacher_summary({**base, "resize": None, "matcher_precision": "32-true"}) == (

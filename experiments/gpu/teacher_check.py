@@ -1,7 +1,8 @@
 """The default teacher's own paths against kornia's on one device (step 5 of check.sh).
 
 ``AlikedLightGlue`` computes ALIKED step by step (``teachers/aliked_dense.py``,
-``teachers/aliked_sparse.py``) and runs LightGlue on a batch's pairs packed
+``teachers/aliked_keypoints.py``, ``teachers/aliked_sparse.py``) and runs LightGlue on a batch's
+pairs packed
 (``teachers/lightglue_packed.py``); the tests check both against kornia on the CPU. This
 script checks them on the device it is given, on Motorcycle crops, and times the teacher
 against kornia's plain path (``ALIKED.forward``, then ``LightGlue.forward`` pair by pair):

@@ -124,7 +124,7 @@ class AlikedBranches:
         ``dst * (in - 1) / (out - 1)`` in float32, the lower neighbour by truncation, the upper
         one clamped to the map, weights ``1 - l`` and ``l`` on each axis), so it equals the
         dense map's value up to rounding. The four neighbours' products of weights form one
-        sparse matrix per branch (``_sparse_rows``): on the bench's batch (39,460 distinct
+        sparse matrix per branch (``sparse_rows``): on the bench's batch (39,460 distinct
         pixels) the descriptor head took 24 against 26 ms with four gathers and three
         ``torch.lerp`` per branch.
         """
@@ -155,11 +155,11 @@ class AlikedBranches:
             columns = torch.stack([rows0 + c0, rows0 + c1, rows1 + c0, rows1 + c1], 1)
             lr, lc = lr[:, 0], lc[:, 0]
             weights = torch.stack([(1 - lr) * (1 - lc), (1 - lr) * lc, lr * (1 - lc), lr * lc], 1)
-            parts.append(_sparse_rows(columns, weights, len(pixels)) @ pixels)
+            parts.append(sparse_rows(columns, weights, len(pixels)) @ pixels)
         return F.normalize(torch.cat(parts, dim=1), p=2.0, dim=1), inverse
 
 
-def _sparse_rows(columns: Tensor, weights: Tensor, width: int) -> Tensor:
+def sparse_rows(columns: Tensor, weights: Tensor, width: int) -> Tensor:
     """The sparse ``[P, width]`` CSR matrix whose row ``p`` holds ``weights[p]`` at
     ``columns[p]`` (``[P, k]`` each, the same number of entries in every row, the columns of a
     row in order; a column repeated at the map's edge adds up, as the tests' border pixels

@@ -22,6 +22,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.nn.utils.rnn import pad_sequence
 
 __all__ = ["dkd_keypoints"]
 
@@ -64,15 +65,9 @@ def dkd_keypoints(dkd: nn.Module, score_map: Tensor) -> tuple[list[Tensor], list
     keypoints = (xy.to(torch.float32) + residual) / wh * 2 - 1
 
     # the scores at the refined keypoints, one grid_sample for the batch
-    longest = max(counts)
-    grid = keypoints.new_zeros(b, longest, 2)
-    slot = torch.arange(len(keypoints), device=device) - torch.repeat_interleave(
-        torch.tensor([0, *counts[:-1]], device=device).cumsum(0),
-        torch.tensor(counts, device=device),
-    )
-    grid[image, slot] = keypoints
+    per_image = list(keypoints.split(counts))
+    grid = pad_sequence(per_image, batch_first=True)  # [B, longest, 2], zeros after each list
     sampled = F.grid_sample(
         score_map, grid[:, None].to(score_map.dtype), mode="bilinear", align_corners=True
     )[:, 0, 0]  # [B, longest]
-    per_image = keypoints.split(counts)
-    return list(per_image), [sampled[i, :n] for i, n in enumerate(counts)]
+    return per_image, [sampled[i, :n] for i, n in enumerate(counts)]

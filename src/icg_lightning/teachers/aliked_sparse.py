@@ -23,14 +23,12 @@ the dense map, with keypoints at the border and an image with one keypoint).
 
 from __future__ import annotations
 
-import warnings
-
 import torch
 import torch.nn.functional as F
 from kornia.feature.aliked.aliked import get_patches
 from torch import Tensor, nn
 
-from .aliked_dense import AlikedBranches
+from .aliked_dense import AlikedBranches, sparse_rows
 
 __all__ = ["sparse_descriptors"]
 
@@ -103,16 +101,8 @@ def sparse_descriptors(
     # Each sample is a weighted sum of 4 distinct pixels: a sparse [N*M, U] matrix times them
     # (gathering the 4 pixels of every sample and summing them took 9 ms more of the 28 ms this
     # head saves on the bench's batch).
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-        samples = torch.sparse_csr_tensor(
-            torch.arange(0, len(index) + 1, 4, device=device),
-            inverse,
-            weight,
-            size=(n * head.n_pos, len(values)),
-            check_invariants=False,  # built sorted and in range here
-        )
-        features = (samples @ values).view(n, head.n_pos, -1)  # [N,M,C]
+    samples = sparse_rows(inverse.view(-1, 4), weight.view(-1, 4), len(values))
+    features = (samples @ values).view(n, head.n_pos, -1)  # [N,M,C]
 
     if mask_w is not None:
         features = features * mask_w[:, :, None]

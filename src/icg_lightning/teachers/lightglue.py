@@ -90,7 +90,8 @@ class LightGlueTeacher(Teacher):
     autocast (``packed_log_assignments(layers_bf16=True)``); the detector, the keypoints, the
     interest maps and the assignment head stay float32. That is another teacher, not a faster
     path to the same one. On the bench's batch (2 CPU threads, a CPU with AMX) the teacher took
-    0.206 s in the training step against 0.247-0.251 s in float32; on the cache test's two
+    0.176 s in the training step against 0.204-0.206 s in float32 (0.206 against 0.247-0.251 s
+    before the packed layers' rewrites of ``lightglue_packed``); on the cache test's two
     Motorcycle crops the assignment moved by up to 0.21 (mean 1.9e-4 per entry), 98 % of its
     rows kept their best column and ``L_cross_soft`` of a fixed student changed by +0.3 %
     (``tests/test_teachers.py``; README, "Speed").
