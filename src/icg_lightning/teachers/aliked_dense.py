@@ -134,7 +134,8 @@ class AlikedBranches:
     def distinct_at(self, index: Tensor) -> tuple[Tensor, Tensor]:
         """``at`` computing each distinct pixel once: ``values`` ``[U,dim]`` of the distinct
         pixels and ``inverse`` ``[P]``, with ``at(index) == values[inverse]`` (neighbouring
-        samples share most of their pixels)."""
+        samples share some pixels: on the bench's batch the descriptor head's 47,808 sample
+        corners are 39,506 distinct pixels)."""
         index, inverse = torch.unique(index, return_inverse=True)
         height, width = self.image_size
         image = index // (height * width)

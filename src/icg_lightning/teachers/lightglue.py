@@ -92,8 +92,8 @@ class LightGlueTeacher(Teacher):
     path to the same one. On the bench's batch (2 CPU threads, a CPU with AMX) the teacher took
     0.176 s in the training step against 0.204-0.206 s in float32 (0.206 against 0.247-0.251 s
     before the packed layers' rewrites of ``lightglue_packed``); on the cache test's two
-    Motorcycle crops the assignment moved by up to 0.21 (mean 1.9e-4 per entry), 98 % of its
-    rows kept their best column and ``L_cross_soft`` of a fixed student changed by +0.3 %
+    Motorcycle crops the assignment moves by up to 0.19 (mean 1.7e-4 per entry), 98.5 % of its
+    rows keep their best column and ``L_cross_soft`` of a fixed student changes by +0.36 %
     (``tests/test_teachers.py``; README, "Speed").
     """
 
