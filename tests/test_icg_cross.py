@@ -9,6 +9,7 @@ from torch.autograd import gradcheck
 
 from icg_lightning.icg import make_cross_decoder, sample_descriptors
 from icg_lightning.icg.assignment import SinkhornPotentials, log_dual_softmax, log_sinkhorn
+from icg_lightning.icg.cross import ViewTokens
 
 
 def test_sampling_hits_cell_centres_and_interpolates():
@@ -263,3 +264,66 @@ def test_packed_decoder_with_a_view_without_keypoints():
     assert torch.allclose(log_p[1, :4, -1].exp(), torch.ones(4), atol=1e-5)
     alone = dec(fl[:1], fr[:1], kl[:1], kr[:1], ml[:1], mr[:1], 4, sl[:1], sr[:1])
     assert torch.allclose(log_p[0], alone[0], atol=1e-5)
+
+
+@pytest.mark.parametrize("empty", [None, "right", "left"])
+def test_per_image_attention_equals_the_padded_one(empty):
+    # The CPU's image-by-image attention on the packed keypoints against the one masked call on
+    # the padded [2B, T] layout (the other devices' path): values and gradients, also with a
+    # view that has no keypoint (its partner's queries then get zero messages in both).
+    torch.manual_seed(0)
+    dec = make_cross_decoder(8, 2, dim=16, num_heads=2)
+    fl, fr, kl, kr, ml, mr, sl, sr = _inputs()
+    if empty == "right":
+        mr[1] = False
+    elif empty == "left":
+        ml[1] = False
+    outputs, grads = [], []
+    for per_image in (True, False):
+        dec.per_image_attention = per_image
+        feats_l, feats_r = fl.clone().requires_grad_(), fr.clone().requires_grad_()
+        log_p = dec(feats_l, feats_r, kl, kr, ml, mr, 4, sl, sr)
+        finite = torch.isfinite(log_p)
+        (log_p[finite] * torch.linspace(-1, 1, int(finite.sum()))).sum().backward()
+        outputs.append(log_p.detach())
+        grads.append(
+            (
+                feats_l.grad,
+                feats_r.grad,
+                dec.self_blocks[0].to_q.weight.grad.clone(),
+                dec.cross_blocks[1].to_kv.weight.grad.clone(),
+            )
+        )
+        dec.zero_grad()
+    per_image, padded = outputs
+    assert torch.equal(torch.isfinite(per_image), torch.isfinite(padded))
+    finite = torch.isfinite(padded)
+    assert not torch.isnan(per_image).any()
+    assert torch.allclose(per_image[finite], padded[finite], atol=1e-5)
+    for got, want in zip(*grads):
+        assert want.abs().max() > 0
+        assert torch.allclose(got, want, atol=1e-6, rtol=1e-4)
+
+
+def test_view_tokens_pick_the_attention_by_device():
+    ml = torch.tensor([[True, True, False]])
+    mr = torch.tensor([[True, False, False]])
+    tokens = ViewTokens(ml, mr)
+    assert tokens.per_image and tokens.counts == [2, 1]
+    assert [tokens.source(i, cross) for cross in (False, True) for i in (0, 1)] == [0, 1, 1, 0]
+    assert not ViewTokens(ml, mr, per_image=False).per_image
+
+
+def test_sinkhorn_forward_in_place_and_general_paths_equal_the_plain_loop():
+    # Finite couplings take the in-place CPU path, couplings with -inf the general one: both
+    # give the potentials of the plain torch.logsumexp loop bit for bit.
+    torch.manual_seed(0)
+    couplings = 4 * torch.randn(2, 6, 7)
+    couplings[1, 4:] = -1e4  # the heads' masked fill
+    log_mu, log_nu = torch.randn(2, 6), torch.randn(2, 7)
+    with_inf = couplings.clone()
+    with_inf[0, 2, 3] = float("-inf")
+    for c in (couplings, with_inf):
+        got = SinkhornPotentials.apply(c, log_mu, log_nu, 7)
+        want = _unrolled_potentials(c, log_mu, log_nu, 7)
+        assert all(torch.equal(a, b) for a, b in zip(got, want))

@@ -23,11 +23,20 @@ parameters). :func:`make_cross_decoder` picks one from the number of layers.
 
 How the work is laid out (:class:`ViewTokens`): both views of the batch run through every block
 at once, as ``2B`` images (left views first), and every per-keypoint layer (the projections,
-LayerNorms, MLPs) runs on the real keypoints only, packed into one ``[P, dim]`` sequence; only the
-attention itself sees the padded ``[2B, T, dim]`` layout it needs. Training crops hold very
-different numbers of keypoints (the synthetic 128x256 crops: 6 to 148 in one batch), so about a
-third of the padded tokens are padding; per keypoint the arithmetic is the one of a view-by-view,
-padded pass (tested against it), without computing the padded rows.
+LayerNorms, MLPs) runs on the real keypoints only, packed into one ``[P, dim]`` sequence. Training
+crops hold very different numbers of keypoints (the synthetic 128x256 crops: 6 to 159 in one
+batch), so about a third of a padded ``[2B, T]`` layout would be padding and half of its attention
+products would be wasted. The attention therefore runs in one of two ways, the same function
+(tested against each other and against a view-by-view padded pass):
+
+- **on the CPU, image by image on the packed sequence**: each image's queries, keys and values are
+  views of the packed projections (``Tensor.split``, whose backward is one concatenation), one
+  unmasked attention call per image, the messages concatenated back. Nothing is padded, masked or
+  scattered. On the bench's batch (8 views, 776 keypoints, 2 threads) one self + cross pair of
+  attentions took 5.8 ms forward + backward against 7.7 ms padded, with the scatter to and gather
+  from the padded layout counted;
+- **elsewhere, padded**: one masked attention call on ``[2B, T]`` per block, since on a GPU a
+  call per image costs more in launches than the padded products.
 """
 
 from __future__ import annotations
@@ -117,18 +126,27 @@ class ViewTokens:
     Args:
         mask_l: ``[B, K]`` bool, False on padding.
         mask_r: ``[B, N]`` bool.
+        per_image: run the attention image by image on the packed keypoints (module
+            docstring); ``None``: on the CPU only. The per-image counts are read to the host
+            once per forward.
     """
 
-    def __init__(self, mask_l: Tensor, mask_r: Tensor) -> None:
+    def __init__(self, mask_l: Tensor, mask_r: Tensor, per_image: bool | None = None) -> None:
         self.pairs = mask_l.shape[0]
         self.sizes = (mask_l.shape[1], mask_r.shape[1])  # K, N
         self.length = max(self.sizes)
         self.mask = torch.cat([self.pad(mask_l), self.pad(mask_r)])  # [2B, T]
         self.index = self.mask.flatten().nonzero().squeeze(1)  # [P] into the flattened [2B*T]
-        self._keys = {
-            False: self._attend(self.mask),
-            True: self._attend(self.swap_views(self.mask)),
-        }
+        # How the attention runs (module docstring): image by image on the CPU, padded elsewhere.
+        self.per_image = mask_l.device.type == "cpu" if per_image is None else per_image
+        if self.per_image:
+            # Real keypoints per image, in packing order (``index`` is image-major).
+            self.counts: list[int] = self.mask.sum(dim=1).tolist()
+        else:
+            self._keys = {
+                False: self._attend(self.mask),
+                True: self._attend(self.swap_views(self.mask)),
+            }
 
     def pad(self, x: Tensor) -> Tensor:
         """``[B, K, ...]`` -> ``[B, T, ...]`` with zeros (False) appended along dim 1."""
@@ -159,6 +177,13 @@ class ViewTokens:
     def swap_views(self, x: Tensor) -> Tensor:
         """Each image's other view: left and right halves of dim 0 exchanged."""
         return torch.cat([x[self.pairs :], x[: self.pairs]])
+
+    def source(self, image: int, cross: bool) -> int:
+        """The image whose keypoints image ``image`` attends to: itself, or with ``cross`` the
+        other view of its pair."""
+        if not cross:
+            return image
+        return image + self.pairs if image < self.pairs else image - self.pairs
 
     def keys(self, cross: bool) -> Tensor:
         """``[2B, 1, 1, T]`` bool: which keys each image's queries attend to (its own view's
@@ -199,16 +224,43 @@ class AttentionBlock(nn.Module):
         )
 
     def forward(self, x: Tensor, tokens: ViewTokens, cross: bool = False) -> Tensor:
+        q, kv = self.to_q(x), self.to_kv(x)
+        if tokens.per_image:
+            message = self._attend_per_image(q, kv, tokens, cross)
+        else:
+            message = self._attend_padded(q, kv, tokens, cross)
+        return x + self.mlp(torch.cat([x, self.merge(message)], dim=-1))
+
+    def _attend_padded(self, q: Tensor, kv: Tensor, tokens: ViewTokens, cross: bool) -> Tensor:
+        """``[P, dim]`` messages from one masked attention call on the padded ``[2B, T]``."""
         images, length = tokens.mask.shape
-        heads, d = self.num_heads, x.shape[-1]
-        q = tokens.unpack(self.to_q(x)).view(images, length, heads, d // heads).transpose(1, 2)
-        kv = tokens.unpack(self.to_kv(x))
+        heads, d = self.num_heads, q.shape[-1]
+        q = tokens.unpack(q).view(images, length, heads, d // heads).transpose(1, 2)
+        kv = tokens.unpack(kv)
         if cross:
             kv = tokens.swap_views(kv)
         key, value = kv.view(images, length, 2, heads, d // heads).permute(2, 0, 3, 1, 4)
         message = F.scaled_dot_product_attention(q, key, value, attn_mask=tokens.keys(cross))
-        message = tokens.pack(message.transpose(1, 2).reshape(images, length, d))
-        return x + self.mlp(torch.cat([x, self.merge(message)], dim=-1))
+        return tokens.pack(message.transpose(1, 2).reshape(images, length, d))
+
+    def _attend_per_image(self, q: Tensor, kv: Tensor, tokens: ViewTokens, cross: bool) -> Tensor:
+        """``[P, dim]`` messages, one unmasked attention call per image on views of the packed
+        ``q`` ``[P, dim]`` and ``kv`` ``[P, 2 dim]``. An image whose source has no keypoint gets
+        zero messages, as in the padded form (uniform attention over zeroed padding)."""
+        heads, d = self.num_heads, q.shape[-1]
+        queries, sources = q.split(tokens.counts), kv.split(tokens.counts)
+        messages = []
+        for image, query in enumerate(queries):
+            n = len(query)
+            source = sources[tokens.source(image, cross)]
+            if not n or not len(source):
+                messages.append(query.new_zeros(n, d))
+                continue
+            key, value = source.view(1, len(source), 2, heads, d // heads).permute(2, 0, 3, 1, 4)
+            query = query.view(1, n, heads, d // heads).transpose(1, 2)
+            message = F.scaled_dot_product_attention(query, key, value)  # [1, heads, n, d/heads]
+            messages.append(message[0].transpose(0, 1).reshape(n, d))
+        return torch.cat(messages)
 
 
 def make_cross_decoder(
@@ -279,7 +331,12 @@ class AttentionDecoder(nn.Module):
         num_heads: attention heads.
         sinkhorn_iters: Sinkhorn iterations.
         use_scores: feed the teacher's keypoint scores to the keypoint encoder (as SuperGlue does).
+
+    ``per_image_attention`` (attribute): how the attention runs, see :class:`ViewTokens`
+    (``None``: image by image on the CPU, padded elsewhere).
     """
+
+    per_image_attention: bool | None = None
 
     def __init__(
         self,
@@ -328,7 +385,7 @@ class AttentionDecoder(nn.Module):
             stride: feature stride.
             scores_l, scores_r: ``[B, K]``, ``[B, N]`` teacher scores (ones if omitted).
         """
-        tokens = ViewTokens(mask_l, mask_r)
+        tokens = ViewTokens(mask_l, mask_r, self.per_image_attention)
         desc = tokens.pack_views(
             sample_descriptors(feats_l, kpts_l, stride), sample_descriptors(feats_r, kpts_r, stride)
         )
