@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from icg_lightning.icg import ICGHeads, IntraDecoder, focal_loss, intra_loss
-from icg_lightning.icg.intra import check_resolution, keypoint_map
+from icg_lightning.icg.intra import check_resolution, focal_terms, keypoint_map
 
 
 def _focal(p_t: float, alpha_t: float) -> float:
@@ -156,3 +156,39 @@ def test_icg_intra_target_option(target):
     assert stats["interest_fraction"].item() == pytest.approx(expected / (16 * 32))
     with pytest.raises(ValueError, match="intra_target"):
         ICGHeads(16, intra_target="nms")
+
+
+@pytest.mark.parametrize("gamma", [2.0, 1.5, 0.0])
+def test_closed_form_focal_gradient_equals_autograd_through_kornia(gamma):
+    # focal_loss's closed-form forward + backward (_FocalSums) against autograd through
+    # kornia's per-pixel expression (focal_terms), in float64 so that only the formulas are
+    # compared: soft and hard targets, logits up to +-40 (p = 1 and p = 0 in float32).
+    torch.manual_seed(0)
+    logits = torch.cat([torch.randn(2, 1, 8, 8) * 4, torch.full((1, 1, 8, 8), 40.0)])
+    logits[2, 0, :4] = -40.0
+    target = torch.rand(3, 1, 8, 8)
+    target[0] = (target[0] > 0.7).float()
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-6)):
+        x = logits.to(dtype)
+        ours = x.clone().requires_grad_()
+        theirs = x.clone().requires_grad_()
+        for normalize in ("pixels", "positives"):
+            got = focal_loss(ours, target.to(dtype), 0.25, gamma, normalize)
+            per_image = focal_terms(theirs, target.to(dtype), 0.25, gamma).flatten(1).sum(1)
+            count = (
+                torch.full_like(per_image, 64.0)
+                if normalize == "pixels"
+                else target.to(dtype).flatten(1).sum(1).clamp(min=1.0)
+            )
+            want = (per_image / count).mean()
+            assert got.item() == pytest.approx(want.item(), rel=tol)
+            (3.0 * got).backward()
+            (3.0 * want).backward()
+            assert torch.isfinite(ours.grad).all()
+            torch.testing.assert_close(ours.grad, theirs.grad, rtol=tol, atol=tol * 1e-3)
+            ours.grad, theirs.grad = None, None
+    with torch.no_grad():  # without autograd: kornia's expression, summed
+        value = focal_loss(logits, target, 0.25, gamma)
+    assert value.item() == pytest.approx(
+        (focal_terms(logits, target, 0.25, gamma).flatten(1).sum(1) / 64).mean().item(), rel=1e-7
+    )

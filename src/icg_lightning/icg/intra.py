@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from kornia.losses import binary_focal_loss_with_logits
 from torch import Tensor, nn
 
@@ -156,15 +157,57 @@ def focal_loss(
             f"focal normalize must be one of {FOCAL_NORMALIZATIONS}, got {normalize!r}"
         )
     target = target.to(logits.dtype)
-    per_pixel = binary_focal_loss_with_logits(
-        logits, target, alpha=alpha, gamma=gamma, reduction="none"
-    )
-    per_image = per_pixel.flatten(1).sum(1)
+    if torch.is_grad_enabled() and logits.requires_grad:
+        per_image = _FocalSums.apply(logits, target, alpha, gamma)
+    else:
+        per_image = focal_terms(logits, target, alpha, gamma).flatten(1).sum(1)
     if normalize == "pixels":
-        count = torch.full_like(per_image, float(per_pixel[0].numel()))
+        count = torch.full_like(per_image, float(logits[0].numel()))
     else:
         count = target.flatten(1).sum(1).clamp(min=1.0)
     return (per_image / count).mean()
+
+
+def focal_terms(logits: Tensor, target: Tensor, alpha: float, gamma: float) -> Tensor:
+    """The per-pixel focal loss ``[B,1,H,W]``, kornia's ``binary_focal_loss_with_logits``
+    (``reduction="none"``): the reference :class:`_FocalSums` is tested against."""
+    return binary_focal_loss_with_logits(logits, target, alpha=alpha, gamma=gamma, reduction="none")
+
+
+class _FocalSums(torch.autograd.Function):
+    """Per-image sums ``[B]`` of the focal terms, with their gradient written in closed form.
+
+    With ``p = sigmoid(x)``, ``lp = log p`` and ``ln = log(1 - p)`` (both ``logsigmoid``, as
+    kornia computes them), a pixel's loss is ``-a t (1-p)^g lp - (1-a)(1-t) p^g ln`` and its
+    derivative ``-a t (1-p)^g ((1-p) - g p lp) - (1-a)(1-t) p^g (g (1-p) ln - p)``. The forward
+    computes both in one pass over the pixels and keeps the derivative; autograd through
+    kornia's expression would record about 25 operations on the full-resolution map and run their
+    backward one by one. On two views of 4x1x128x256 (the bench's batch, 2 CPU threads) the
+    loss's forward + backward took 2.0 against 3.7 ms (one process, the two in turn, medians of
+    37 calls). In float64 the two agree to 1e-12 in value and gradient, in float32 to 1e-6
+    (``tests/test_icg_intra.py``). The target gets no gradient (it is the teacher's map).
+    Without autograd, :func:`focal_loss` sums kornia's expression itself.
+    """
+
+    @staticmethod
+    def forward(ctx, logits: Tensor, target: Tensor, alpha: float, gamma: float) -> Tensor:
+        log_p = F.logsigmoid(logits)
+        log_q = F.logsigmoid(-logits)  # log(1 - p), accurate where p is near 1
+        p, q = log_p.exp(), log_q.exp()
+        neg_t = 1.0 - target
+        pos_w = (gamma * log_q).exp_().mul_(target).mul_(alpha)  # a t (1-p)^g
+        neg_w = (gamma * log_p).exp_().mul_(neg_t).mul_(1.0 - alpha)  # (1-a)(1-t) p^g
+        loss = (pos_w * log_p).add_(neg_w * log_q).neg_()
+        grad = pos_w.mul_(q - gamma * p * log_p)
+        grad.add_(neg_w.mul_(gamma * q * log_q - p)).neg_()
+        ctx.save_for_backward(grad)
+        return loss.flatten(1).sum(1)
+
+    @staticmethod
+    def backward(ctx, grad_sums: Tensor):
+        (grad,) = ctx.saved_tensors
+        shape = (-1,) + (1,) * (grad.ndim - 1)
+        return grad * grad_sums.view(shape), None, None, None
 
 
 def keypoint_map(keypoints: Tensor, mask: Tensor, height: int, width: int) -> Tensor:
