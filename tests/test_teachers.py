@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import importlib.util
 from pathlib import Path
 
@@ -27,6 +28,7 @@ from icg_lightning.teachers import (
     rename_lightglue_keys,
     teacher_size,
 )
+from icg_lightning.teachers.aliked_blocks import backbone_block
 from icg_lightning.teachers.aliked_dense import aliked_branches, aliked_dense_maps
 from icg_lightning.teachers.aliked_keypoints import dkd_keypoints
 from icg_lightning.teachers.aliked_sparse import sparse_descriptors
@@ -278,6 +280,59 @@ def test_aliked_detect_equals_kornias_forward(aliked, motorcycle, size):
         torch.testing.assert_close(a.descriptors, b.descriptors, atol=1e-4, rtol=0)
         counts.append(len(a.keypoints))
     assert counts[0] > 50 and counts[1] > 50 and counts[2] < 20, counts  # texture, blank
+
+
+def test_deformable_blocks_equal_kornias_bit_for_bit(aliked, motorcycle):
+    """``backbone_block`` on ALIKED's blocks 3 and 4 (deformable, restated without kornia's NaN
+    guard) gives kornia's values bit for bit on a Motorcycle batch and at a pixel-exact edge
+    case (zero input: every offset is the offset network's bias); a non-finite offset goes back
+    to kornia's function (NaN where kornia writes NaN); with autograd the module runs."""
+    left, right, _ = motorcycle
+    images = torch.cat([left[..., 100:228, 200:456], right[..., 150:278, 300:556]])
+    detector = aliked.detector
+    with torch.no_grad():
+        x = detector.block1(images)
+        x2 = detector.block2(torch.nn.functional.avg_pool2d(x, 2))
+        x3_in = torch.nn.functional.avg_pool2d(x2, 4)
+        x3 = backbone_block(detector.block3, x3_in)
+        assert torch.equal(x3, detector.block3(x3_in))
+        x4_in = torch.nn.functional.avg_pool2d(x3, 4)
+        assert torch.equal(backbone_block(detector.block4, x4_in), detector.block4(x4_in))
+        zeros = torch.zeros_like(x3_in)
+        assert torch.equal(backbone_block(detector.block3, zeros), detector.block3(zeros))
+        broken = x3_in.clone()
+        broken[0, :, 3, 5] = float("inf")
+        ours, theirs = backbone_block(detector.block3, broken), detector.block3(broken)
+        assert torch.isnan(theirs).any()
+        assert torch.equal(torch.isnan(ours), torch.isnan(theirs))
+        assert torch.equal(ours.nan_to_num(), theirs.nan_to_num())
+    with torch.enable_grad():
+        assert torch.equal(backbone_block(detector.block3, x3_in), detector.block3(x3_in))
+
+
+def test_folded_plain_blocks_equal_kornias_up_to_rounding(aliked, motorcycle):
+    """Blocks 1 and 2 with their BatchNorms folded into the convolutions: kornia's values up to
+    rounding (and not bit for bit, so the fold is really used); with autograd or in training
+    mode the module itself runs."""
+    left, right, _ = motorcycle
+    images = torch.cat([left[..., 100:228, 200:456], right[..., 150:278, 300:556]])
+    images = images.contiguous(memory_format=torch.channels_last)
+    detector = aliked.detector
+    with torch.no_grad():
+        x1, want1 = backbone_block(detector.block1, images), detector.block1(images)
+        pooled = torch.nn.functional.avg_pool2d(want1, 2)
+        x2, want2 = backbone_block(detector.block2, pooled), detector.block2(pooled)
+    for got, want in ((x1, want1), (x2, want2)):
+        assert not torch.equal(got, want)
+        torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
+    with torch.enable_grad():
+        assert torch.equal(backbone_block(detector.block1, images), detector.block1(images))
+    # training mode (batch statistics, running ones updated): the module's own forward
+    ours, theirs = copy.deepcopy(detector.block2).train(), copy.deepcopy(detector.block2).train()
+    with torch.no_grad():
+        assert torch.equal(backbone_block(ours, pooled), theirs(pooled))
+    assert torch.equal(ours.bn1.running_mean, theirs.bn1.running_mean)
+    assert not torch.equal(ours.bn1.running_mean, detector.block2.bn1.running_mean)
 
 
 @pytest.mark.parametrize("mode", ["aliked", "top_k", "radius_3"])

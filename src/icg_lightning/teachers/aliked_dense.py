@@ -33,6 +33,10 @@ maps are identical, keypoints within 2e-5 px and the assignment within 1e-4
 (``tests/test_teachers.py`` checks keypoints, scores and descriptors against kornia's
 ``ALIKED.forward``).
 
+4. **The backbone's blocks** (``aliked_blocks``): the BatchNorms of blocks 1 and 2 folded into
+   their convolutions (rounding), and the deformable blocks 3 and 4 without kornia's NaN guard
+   when every offset is finite (bit for bit): 5 ms less on the bench's batch.
+
 The teacher no longer builds the dense feature map at all: ``aliked_branches`` stops at the
 four branch maps (``AlikedBranches``) and the score map, and the descriptor head reads the
 feature map only at the pixels it samples (``AlikedBranches.at``, ``aliked_sparse``): 0.112 s
@@ -53,6 +57,8 @@ import torch
 import torch.nn.functional as F
 from kornia.feature.aliked.aliked import InputPadder
 from torch import Tensor, nn
+
+from .aliked_blocks import backbone_block
 
 # ALIKED pads its input to a multiple of the backbone's total stride.
 ALIKED_STRIDE = 32
@@ -157,7 +163,10 @@ class AlikedBranches:
             lr, lc = lr[:, 0], lc[:, 0]
             weights = torch.stack([(1 - lr) * (1 - lc), (1 - lr) * lc, lr * (1 - lc), lr * lc], 1)
             parts.append(sparse_rows(columns, weights, len(pixels)) @ pixels)
-        return F.normalize(torch.cat(parts, dim=1), p=2.0, dim=1), inverse
+        # ``F.normalize``'s division, in place on the new matrix (the same values bit for bit)
+        values = torch.cat(parts, dim=1)
+        norm = torch.linalg.vector_norm(values, dim=1, keepdim=True).clamp_min_(1e-12)
+        return values.div_(norm), inverse
 
 
 def sparse_rows(columns: Tensor, weights: Tensor, width: int) -> Tensor:
@@ -210,8 +219,9 @@ def aliked_branches(
 
     x1 = detector.block1(x)
     x2 = detector.block2(F.avg_pool2d(x1, 2))
-    x3 = detector.block3(F.avg_pool2d(x2, 4))
-    x4 = detector.block4(F.avg_pool2d(x3, 4))
+    # (4) the deformable blocks without kornia's NaN-guard copies (``aliked_blocks``)
+    x3 = backbone_block(detector.block3, F.avg_pool2d(x2, 4))
+    x4 = backbone_block(detector.block4, F.avg_pool2d(x3, 4))
     projections = (detector.conv1, detector.conv2, detector.conv3, detector.conv4)
     ys = [torch.selu(conv(xi)) for conv, xi in zip(projections, (x1, x2, x3, x4))]
     branches = AlikedBranches(ys, padder, tuple(images.shape[-2:]), channels_last)
