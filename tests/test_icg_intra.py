@@ -192,3 +192,22 @@ def test_closed_form_focal_gradient_equals_autograd_through_kornia(gamma):
     assert value.item() == pytest.approx(
         (focal_terms(logits, target, 0.25, gamma).flatten(1).sum(1) / 64).mean().item(), rel=1e-7
     )
+
+
+def test_bottleneck_in_place_sum_equals_the_plain_one():
+    # relu(x + body(x)) computed in place on body's output: the same values and gradients
+    # bit for bit as the out-of-place sum (and autograd accepts the in-place step).
+    from icg_lightning.icg.intra import Bottleneck
+
+    torch.manual_seed(0)
+    block = Bottleneck(32)
+    x = torch.randn(2, 32, 6, 10)
+    results = []
+    for forward in (block, lambda t: block.act(t + block.body(t))):
+        leaf = x.clone().requires_grad_()
+        out = forward(leaf)
+        (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+        results.append((out.detach(), leaf.grad, block.body[0].weight.grad.clone()))
+        block.zero_grad()
+    for got, want in zip(*results):
+        assert torch.equal(got, want)

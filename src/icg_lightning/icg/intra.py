@@ -66,7 +66,10 @@ class Bottleneck(nn.Module):
         self.act = nn.ReLU(inplace=True)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.act(x + self.body(x))
+        # The sum in place on the body's output (its last BatchNorm keeps its input, not its
+        # output, for the backward): no new full-size map. The same values bit for bit.
+        out = self.body(x)
+        return self.act(out.add_(x))
 
 
 class IntraDecoder(nn.Module):
