@@ -32,9 +32,10 @@ products would be wasted. The attention therefore runs in one of two ways, the s
 - **on the CPU, image by image on the packed sequence**: each image's queries, keys and values are
   views of the packed projections (``Tensor.split``, whose backward is one concatenation), one
   unmasked attention call per image, the messages concatenated back. Nothing is padded, masked or
-  scattered. On the bench's batch (8 views, 776 keypoints, 2 threads) one self + cross pair of
+  scattered. On 8 views of a training batch (776 keypoints, 2 threads) one self + cross pair of
   attentions took 5.8 ms forward + backward against 7.7 ms padded, with the scatter to and gather
-  from the padded layout counted, and the whole decoder with its soft loss 81.9 against 87.5 ms;
+  from the padded layout counted; on the bench's batch (747 keypoints) the whole decoder with its
+  soft loss took 81.9 against 87.5 ms;
 - **elsewhere, padded**: one masked attention call on ``[2B, T]`` per block. On a GPU a call per
   image would cost more in kernel launches than the padded products save (an expectation, not
   measured: no GPU here).
