@@ -327,6 +327,14 @@ def test_folded_plain_blocks_equal_kornias_up_to_rounding(aliked, motorcycle):
         torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
     with torch.enable_grad():
         assert torch.equal(backbone_block(detector.block1, images), detector.block1(images))
+    # the folded weights follow a changed BatchNorm (its running statistics are buffers)
+    changed = copy.deepcopy(detector.block1)
+    with torch.no_grad():
+        backbone_block(changed, images)  # folds once
+        changed.bn2.running_mean.add_(0.5)
+        torch.testing.assert_close(
+            backbone_block(changed, images), changed(images), atol=2e-5, rtol=1e-5
+        )
     # training mode (batch statistics, running ones updated): the module's own forward
     ours, theirs = copy.deepcopy(detector.block2).train(), copy.deepcopy(detector.block2).train()
     with torch.no_grad():
