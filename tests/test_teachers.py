@@ -310,37 +310,25 @@ def test_deformable_blocks_equal_kornias_bit_for_bit(aliked, motorcycle):
         assert torch.equal(backbone_block(detector.block3, x3_in), detector.block3(x3_in))
 
 
-def test_folded_plain_blocks_equal_kornias_up_to_rounding(aliked, motorcycle):
-    """Blocks 1 and 2 with their BatchNorms folded into the convolutions: kornia's values up to
-    rounding (and not bit for bit, so the fold is really used); with autograd or in training
-    mode the module itself runs."""
+def test_other_blocks_run_kornias_module(aliked, motorcycle):
+    """Blocks 1 and 2 (plain convolutions) and a deformable block in training mode run the
+    module itself: the same values bit for bit, and in training mode the same updates of the
+    running statistics."""
     left, right, _ = motorcycle
     images = torch.cat([left[..., 100:228, 200:456], right[..., 150:278, 300:556]])
-    images = images.contiguous(memory_format=torch.channels_last)
     detector = aliked.detector
     with torch.no_grad():
-        x1, want1 = backbone_block(detector.block1, images), detector.block1(images)
-        pooled = torch.nn.functional.avg_pool2d(want1, 2)
-        x2, want2 = backbone_block(detector.block2, pooled), detector.block2(pooled)
-    for got, want in ((x1, want1), (x2, want2)):
-        assert not torch.equal(got, want)
-        torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
-    with torch.enable_grad():
-        assert torch.equal(backbone_block(detector.block1, images), detector.block1(images))
-    # the folded weights follow a changed BatchNorm (its running statistics are buffers)
-    changed = copy.deepcopy(detector.block1)
+        x1 = backbone_block(detector.block1, images)
+        assert torch.equal(x1, detector.block1(images))
+        pooled = torch.nn.functional.avg_pool2d(x1, 2)
+        x2 = backbone_block(detector.block2, pooled)
+        assert torch.equal(x2, detector.block2(pooled))
+        x3_in = torch.nn.functional.avg_pool2d(x2, 4)
+    ours, theirs = copy.deepcopy(detector.block3).train(), copy.deepcopy(detector.block3).train()
     with torch.no_grad():
-        backbone_block(changed, images)  # folds once
-        changed.bn2.running_mean.add_(0.5)
-        torch.testing.assert_close(
-            backbone_block(changed, images), changed(images), atol=2e-5, rtol=1e-5
-        )
-    # training mode (batch statistics, running ones updated): the module's own forward
-    ours, theirs = copy.deepcopy(detector.block2).train(), copy.deepcopy(detector.block2).train()
-    with torch.no_grad():
-        assert torch.equal(backbone_block(ours, pooled), theirs(pooled))
+        assert torch.equal(backbone_block(ours, x3_in), theirs(x3_in))
     assert torch.equal(ours.bn1.running_mean, theirs.bn1.running_mean)
-    assert not torch.equal(ours.bn1.running_mean, detector.block2.bn1.running_mean)
+    assert not torch.equal(ours.bn1.running_mean, detector.block3.bn1.running_mean)
 
 
 @pytest.mark.parametrize("mode", ["aliked", "top_k", "radius_3"])

@@ -229,18 +229,21 @@ class SinkhornPotentials(torch.autograd.Function):
         # handling, which finite sums never need, and without a new matrix per step. The same
         # values bit for bit; the forward took 3.3 against 4.2 ms on the default batch's
         # ``[4, 145, 149]`` (2 threads). No autograd runs here, so in place is safe.
-        lean = couplings.device.type == "cpu" and bool(torch.isfinite(couplings).all())
-        work = torch.empty_like(couplings) if lean else None
+        if couplings.device.type == "cpu" and bool(torch.isfinite(couplings).all()):
+            work = torch.empty_like(couplings)
+
+            def lse(potential: Tensor, dim: int) -> Tensor:
+                return _logsumexp_into(work, couplings, potential, dim)
+
+        else:
+
+            def lse(potential: Tensor, dim: int) -> Tensor:
+                return logsumexp(couplings + potential, dim)
+
         for _ in range(iters):
-            if lean:
-                row = _logsumexp_into(work, couplings, v[:, None, :], dim=2)
-            else:
-                row = logsumexp(couplings + v[:, None, :], dim=2)
+            row = lse(v[:, None, :], 2)
             u = log_mu - row
-            if lean:
-                col = _logsumexp_into(work, couplings, u[:, :, None], dim=1)
-            else:
-                col = logsumexp(couplings + u[:, :, None], dim=1)
+            col = lse(u[:, :, None], 1)
             v = log_nu - col
             history.append((u, v, row, col))
         ctx.iters = iters

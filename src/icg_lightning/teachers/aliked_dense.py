@@ -33,9 +33,8 @@ maps are identical, keypoints within 2e-5 px and the assignment within 1e-4
 (``tests/test_teachers.py`` checks keypoints, scores and descriptors against kornia's
 ``ALIKED.forward``).
 
-4. **The backbone's blocks** (``aliked_blocks``): the BatchNorms of blocks 1 and 2 folded into
-   their convolutions (rounding), and the deformable blocks 3 and 4 without kornia's NaN guard
-   when every offset is finite (bit for bit): 5 ms less on the bench's batch.
+4. **The deformable blocks 3 and 4 skip kornia's NaN guard** when every offset is finite
+   (``aliked_blocks``): the same values bit for bit, 3 ms less on the bench's batch.
 
 The teacher no longer builds the dense feature map at all: ``aliked_branches`` stops at the
 four branch maps (``AlikedBranches``) and the score map, and the descriptor head reads the
