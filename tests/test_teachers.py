@@ -310,25 +310,39 @@ def test_deformable_blocks_equal_kornias_bit_for_bit(aliked, motorcycle):
         assert torch.equal(backbone_block(detector.block3, x3_in), detector.block3(x3_in))
 
 
-def test_other_blocks_run_kornias_module(aliked, motorcycle):
-    """Blocks 1 and 2 (plain convolutions) and a deformable block in training mode run the
-    module itself: the same values bit for bit, and in training mode the same updates of the
-    running statistics."""
+def test_folded_plain_blocks_equal_kornias_up_to_rounding(aliked, motorcycle):
+    """Blocks 1 and 2 with their BatchNorms folded into the convolutions: kornia's values up to
+    rounding (and not bit for bit, so the fold is really used); the folded weights follow a
+    changed BatchNorm; with autograd, or in training mode (batch statistics, running ones
+    updated), the module itself runs."""
     left, right, _ = motorcycle
     images = torch.cat([left[..., 100:228, 200:456], right[..., 150:278, 300:556]])
+    images = images.contiguous(memory_format=torch.channels_last)  # as aliked_branches runs
     detector = aliked.detector
     with torch.no_grad():
-        x1 = backbone_block(detector.block1, images)
-        assert torch.equal(x1, detector.block1(images))
-        pooled = torch.nn.functional.avg_pool2d(x1, 2)
-        x2 = backbone_block(detector.block2, pooled)
-        assert torch.equal(x2, detector.block2(pooled))
-        x3_in = torch.nn.functional.avg_pool2d(x2, 4)
-    ours, theirs = copy.deepcopy(detector.block3).train(), copy.deepcopy(detector.block3).train()
+        x1, want1 = backbone_block(detector.block1, images), detector.block1(images)
+        pooled = torch.nn.functional.avg_pool2d(want1, 2)
+        x2, want2 = backbone_block(detector.block2, pooled), detector.block2(pooled)
+    for got, want in ((x1, want1), (x2, want2)):
+        assert not torch.equal(got, want)
+        torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
+    with torch.enable_grad():
+        assert torch.equal(backbone_block(detector.block1, images), detector.block1(images))
+    changed = copy.deepcopy(detector.block1)
     with torch.no_grad():
-        assert torch.equal(backbone_block(ours, x3_in), theirs(x3_in))
-    assert torch.equal(ours.bn1.running_mean, theirs.bn1.running_mean)
-    assert not torch.equal(ours.bn1.running_mean, detector.block3.bn1.running_mean)
+        backbone_block(changed, images)  # folds once
+        changed.bn2.running_mean.add_(0.5)  # a buffer changed in place: folded again
+        torch.testing.assert_close(
+            backbone_block(changed, images), changed(images), atol=2e-5, rtol=1e-5
+        )
+    with torch.no_grad():
+        x3_in = torch.nn.functional.avg_pool2d(want2, 4)
+    for block, x in ((detector.block2, pooled), (detector.block3, x3_in)):
+        ours, theirs = copy.deepcopy(block).train(), copy.deepcopy(block).train()
+        with torch.no_grad():
+            assert torch.equal(backbone_block(ours, x), theirs(x))
+        assert torch.equal(ours.bn1.running_mean, theirs.bn1.running_mean)
+        assert not torch.equal(ours.bn1.running_mean, block.bn1.running_mean)
 
 
 @pytest.mark.parametrize("mode", ["aliked", "top_k", "radius_3"])
@@ -456,6 +470,29 @@ def float64_lightglue(matcher, pairs, size):
         }
         out.append(probabilities(exact(data)["log_assignment"][0]))
     return out
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16])
+def test_rotary_encoding_equals_kornias_bit_for_bit(dtype):
+    """The packed matcher's rotation of queries and keys (complex factors in float32 and
+    float64, kornia's function otherwise) on the strided q/k view it gets: kornia's values."""
+    from kornia.feature.lightglue import apply_cached_rotary_emb
+
+    from icg_lightning.teachers.lightglue_packed import _RotaryEncoding
+
+    gen = torch.Generator().manual_seed(0)
+    tokens, heads, dim = 37, 4, 64
+    projected = torch.randn(1, 1, tokens, dim // 2, generator=gen, dtype=torch.float64) * 3
+    encoding = torch.stack([projected.cos(), projected.sin()]).unsqueeze(-3)
+    encoding = encoding.repeat_interleave(2, dim=-1).to(dtype)  # as LightGlue's posenc builds it
+    qkv = torch.randn(1, tokens, 3 * heads * dim, generator=gen).to(dtype)
+    qkv = qkv.unflatten(-1, (3, heads, -1)).permute(2, 0, 3, 1, 4)  # [3,1,H,T,d], strided
+    rotary = _RotaryEncoding(encoding[:, 0])
+    assert (rotary.factors is None) == (dtype == torch.bfloat16)
+    ours, theirs = rotary.rotate(qkv[:2]), apply_cached_rotary_emb(encoding[:, 0], qkv[:2])
+    assert ours.shape == theirs.shape == (2, 1, heads, tokens, dim)
+    assert torch.equal(ours, theirs)
+    assert not torch.equal(ours, qkv[:2])  # it does rotate
 
 
 def test_derived_weights_are_remade_when_their_layers_change():

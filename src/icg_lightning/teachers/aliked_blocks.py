@@ -1,53 +1,93 @@
-"""ALIKED's deformable blocks (3 and 4) without the NaN guard's copy: the same values bit for bit.
+"""ALIKED's backbone blocks for the teacher's inference: BatchNorms folded, the DCN's NaN guard
+skipped.
 
-ALIKED's last two backbone blocks are residual blocks whose two 3x3 convolutions are deformable
-(DCNv1: a plain convolution predicts an offset for each of the 9 taps of each output pixel, the
-input is sampled bilinearly at the moved taps, and the samples are multiplied by the kernel).
-kornia runs them with its pure-PyTorch ``deform_conv2d``, which, without autograd, builds the
-taps' sampling grid, samples them with one ``grid_sample`` and multiplies with one ``bmm``. Before
-the product it copies the samples once more to write NaN where an offset is not finite
-(``masked_fill`` out of place, after an ``isfinite`` pass), because ``grid_sample`` treats such a
-position differently on different devices.
+ALIKED's backbone is four blocks: a plain two-convolution block (``ConvBlock``) and three
+residual blocks (``ResBlock``), the last two with deformable 3x3 convolutions. Every convolution
+is followed by an inference-mode BatchNorm, which is an affine map per channel. Two rewrites:
 
-Here the offsets are checked first (one pass over ``[B,18,h,w]``, a sixth of the samples' size)
-and only a non-finite one sends the convolution back to kornia's function. Every other step is
-kornia's arithmetic in the same order, so the blocks give kornia's values bit for bit
-(``tests/test_teachers.py``). On 2 CPU threads and the bench's 8 views of 128x256 (one process,
-the two in turn, medians): block 3 6.1 against 7.6 ms, block 4 1.9 against 2.3 ms; the whole
-detection 97.9 against 100.9 ms.
+1. **BatchNorms folded into the plain convolutions** (blocks 1 and 2): ``BN(W * x) =
+   (s W) * x + (beta - s mu)`` with ``s = gamma / sqrt(var + eps)``; the folded weights are made
+   once in float64, rounded to the layer's dtype, and remade when the layers change
+   (``teachers.derived``). At full and half resolution each BatchNorm is a pass over 4-8 M
+   values. This moves the results by rounding only: on the test's Motorcycle crops the block
+   outputs are within 2e-5 of kornia's; the teacher's keypoints within 1e-4 px.
+2. **The deformable blocks 3 and 4 without the NaN guard's copies.** kornia's pure-PyTorch
+   ``deform_conv2d`` builds the taps' sampling grid, samples them with one ``grid_sample`` and
+   multiplies with one ``bmm``; before the product it copies the samples once more to write NaN
+   where an offset is not finite (``masked_fill`` out of place, after an ``isfinite`` pass),
+   because ``grid_sample`` treats such a position differently on different devices. Here the
+   offsets are checked first (one pass over ``[B,18,h,w]``, a sixth of the samples' size) and
+   only a non-finite one sends the convolution back to kornia's function. Every other step is
+   kornia's arithmetic in the same order, so these blocks give kornia's values bit for bit
+   (their BatchNorms are left as they are for that reason: their maps are small).
 
-Only inference (no autograd, eval mode) and the configuration of the released ALIKED models are
-restated (no modulation mask, stride 1, dilation 1, one group, one offset group); any other
-block, blocks 1 and 2 included, runs kornia's module as it is. (Folding blocks 1 and 2's
-BatchNorms into their convolutions was timed alone at 24.1 against 26.7 ms, with outputs within
-1.7e-5, and is not applied: it would move the teacher's outputs by rounding.)
+On 2 CPU threads and 8 channels-last views of 128x256 (Motorcycle crops, the bench's batch
+size; one process, the rewritten and kornia's blocks in turn, 30 calls, medians): blocks 1 + 2
+58.2 against 68.3 ms, block 3 17.7 against 21.6 ms, block 4 4.9 against 5.3 ms.
+
+Only inference (no autograd, BatchNorms in eval mode) and the configuration of the released
+ALIKED models (plain convolutions of any padding; deformable ones without modulation mask,
+stride 1, dilation 1, one group, one offset group) are restated; anything else runs kornia's
+module as it is (``tests/test_teachers.py``).
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from kornia.feature.aliked.aliked import DeformableConv2d, ResBlock
+from kornia.feature.aliked.aliked import ConvBlock, DeformableConv2d, ResBlock
 from kornia.feature.aliked.deform_conv2d import deform_conv2d
 from torch import Tensor, nn
+
+from .derived import derived
 
 __all__ = ["backbone_block"]
 
 
 def backbone_block(block: nn.Module, x: Tensor) -> Tensor:
-    """``block(x)`` for one of ALIKED's backbone blocks; a deformable residual block of the
-    supported configuration (module docstring) runs without the NaN guard's copy."""
-    if (
-        torch.is_grad_enabled()
-        or block.training
-        or type(block) is not ResBlock
-        or not all(_plain_dcn(conv) for conv in (block.conv1, block.conv2))
-    ):
+    """``block(x)`` for one of ALIKED's backbone blocks, rewritten as the module docstring says
+    where it applies (inference, a supported configuration), else the module itself."""
+    if torch.is_grad_enabled() or block.training or type(block) not in (ConvBlock, ResBlock):
         return block(x)
-    out = block.gate(block.bn1(_deformable_conv(block.conv1, x)))
-    out = block.bn2(_deformable_conv(block.conv2, out))
+    convs = (block.conv1, block.conv2)
+    if all(type(conv) is nn.Conv2d for conv in convs) and _frozen(block.bn1, block.bn2):
+        w1, b1, w2, b2 = derived(block, _fold_batch_norms, block)
+        out = block.gate(_conv(block.conv1, x, w1, b1))
+        out = _conv(block.conv2, out, w2, b2)
+        if type(block) is ConvBlock:
+            return block.gate(out)
+    elif type(block) is ResBlock and all(_plain_dcn(conv) for conv in convs):
+        out = block.gate(block.bn1(_deformable_conv(block.conv1, x)))
+        out = block.bn2(_deformable_conv(block.conv2, out))
+    else:
+        return block(x)
     identity = x if block.downsample is None else block.downsample(x)
     return block.gate(out + identity)
+
+
+def _frozen(*norms: nn.Module) -> bool:
+    """BatchNorms that are affine maps: eval mode with running statistics."""
+    return all(
+        type(bn) is nn.BatchNorm2d and not bn.training and bn.running_var is not None
+        for bn in norms
+    )
+
+
+def _fold_batch_norms(block: nn.Module) -> tuple[Tensor, ...]:
+    """``(W1, b1, W2, b2)``: each of the block's convolutions with its BatchNorm folded in."""
+    folded: list[Tensor] = []
+    for conv, bn in ((block.conv1, block.bn1), (block.conv2, block.bn2)):
+        scale = bn.weight.double() / (bn.running_var.double() + bn.eps).sqrt()
+        shift = bn.bias.double() - bn.running_mean.double() * scale
+        if conv.bias is not None:
+            shift = shift + conv.bias.double() * scale
+        weight = conv.weight.double() * scale.view(-1, 1, 1, 1)
+        folded += [weight.to(conv.weight.dtype), shift.to(conv.weight.dtype)]
+    return tuple(folded)
+
+
+def _conv(conv: nn.Conv2d, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    return F.conv2d(x, weight, bias, conv.stride, conv.padding, conv.dilation, conv.groups)
 
 
 def _plain_dcn(conv: nn.Module) -> bool:

@@ -33,8 +33,14 @@ maps are identical, keypoints within 2e-5 px and the assignment within 1e-4
 (``tests/test_teachers.py`` checks keypoints, scores and descriptors against kornia's
 ``ALIKED.forward``).
 
-4. **The deformable blocks 3 and 4 skip kornia's NaN guard** when every offset is finite
-   (``aliked_blocks``): the same values bit for bit, 3 ms less on the bench's batch.
+4. **The backbone's blocks, rewritten for inference** (``aliked_blocks``): the BatchNorms of
+   the plain blocks 1 and 2 folded into their convolutions (rounding only), the deformable
+   blocks 3 and 4 without kornia's NaN guard (bit for bit); the four SELUs in place, and on
+   the CPU the 8-channel projections of branches 2-4 made channels-last before their
+   upsampling, so that it and the in-place sum into the channels-last logits run in one layout
+   (rounding only). With these ``aliked_branches`` took 66.8 against 74.2 ms on the bench's
+   batch (one process, the two in turn, 30 calls, medians); score map within 5e-6 of the code
+   before, branch maps within 2e-5.
 
 The teacher no longer builds the dense feature map at all: ``aliked_branches`` stops at the
 four branch maps (``AlikedBranches``) and the score map, and the descriptor head reads the
@@ -49,8 +55,6 @@ ALIKED's, restated here; the padding to multiples of 32 is kornia's own ``InputP
 """
 
 from __future__ import annotations
-
-import warnings
 
 import torch
 import torch.nn.functional as F
@@ -128,10 +132,10 @@ class AlikedBranches:
         Each upsampled value is computed as ``F.interpolate`` does on the CPU (source position
         ``dst * (in - 1) / (out - 1)`` in float32, the lower neighbour by truncation, the upper
         one clamped to the map, weights ``1 - l`` and ``l`` on each axis), so it equals the
-        dense map's value up to rounding. The four neighbours' products of weights form one
-        sparse matrix per branch (``sparse_rows``): on the bench's batch (39,460 distinct
-        pixels) the descriptor head took 24 against 26 ms with four gathers and three
-        ``torch.lerp`` per branch.
+        dense map's value up to rounding. Each value is the sum of its four neighbours weighted
+        by the products of the axis weights, one ``weighted_rows`` call per branch (first as a
+        sparse matrix product: on the bench's batch, 39,460 distinct pixels, the descriptor
+        head took 24 against 26 ms with four gathers and three ``torch.lerp`` per branch).
         """
         values, inverse = self.distinct_at(index)
         return values[inverse]
@@ -156,33 +160,31 @@ class AlikedBranches:
             r0, r1, lr = _source_pixels(row, h, self.padded_size[0])
             c0, c1, lc = _source_pixels(col, w, self.padded_size[1])
             rows0, rows1 = (first + r0) * w, (first + r1) * w
-            # The 4 neighbours' weights as one sparse [P, B*h*w] matrix (4 entries a row) times
-            # the map: one pass over the output instead of 4 gathers and 3 interpolations.
+            # The 4 neighbours' weighted sum in one pass over the output (``weighted_rows``)
+            # instead of 4 gathers and 3 interpolations.
             columns = torch.stack([rows0 + c0, rows0 + c1, rows1 + c0, rows1 + c1], 1)
             lr, lc = lr[:, 0], lc[:, 0]
             weights = torch.stack([(1 - lr) * (1 - lc), (1 - lr) * lc, lr * (1 - lc), lr * lc], 1)
-            parts.append(sparse_rows(columns, weights, len(pixels)) @ pixels)
+            parts.append(weighted_rows(columns, weights, pixels))
         # ``F.normalize``'s division, in place on the new matrix (the same values bit for bit)
         values = torch.cat(parts, dim=1)
         norm = torch.linalg.vector_norm(values, dim=1, keepdim=True).clamp_min_(1e-12)
         return values.div_(norm), inverse
 
 
-def sparse_rows(columns: Tensor, weights: Tensor, width: int) -> Tensor:
-    """The sparse ``[P, width]`` CSR matrix whose row ``p`` holds ``weights[p]`` at
-    ``columns[p]`` (``[P, k]`` each, the same number of entries in every row, the columns of a
-    row in order; a column repeated at the map's edge adds up, as the tests' border pixels
-    check)."""
-    rows, k = columns.shape
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-        return torch.sparse_csr_tensor(
-            torch.arange(0, rows * k + 1, k, device=columns.device),
-            columns.flatten(),
-            weights.flatten(),
-            size=(rows, width),
-            check_invariants=False,  # in range and in order by construction
-        )
+def weighted_rows(columns: Tensor, weights: Tensor, table: Tensor) -> Tensor:
+    """``[P, C]``: row ``p`` is ``sum_k weights[p, k] * table[columns[p, k]]`` (``columns`` and
+    ``weights`` ``[P, k]``, ``table`` ``[N, C]``; a column repeated at the map's edge adds up,
+    as the tests' border pixels check).
+
+    ``F.embedding_bag`` in sum mode with per-sample weights computes exactly this without
+    materialising the ``[P, k, C]`` gather. It replaced the product of a sparse CSR ``[P, N]``
+    matrix with ``table`` (the same sums, in another rounding: within 1e-6): on 2 threads,
+    18,448 rows of 4 entries from a ``[60822, 128]`` table (the descriptor head's samples on
+    Motorcycle crops) took 1.9-2.1 against 6.7-6.8 ms (AMD EPYC, one process, medians), the
+    CSR product paying for a zero-filled output and a layout copy.
+    """
+    return F.embedding_bag(columns, table, per_sample_weights=weights, mode="sum")
 
 
 def _source_pixels(dst: Tensor, size_in: int, size_out: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -216,13 +218,15 @@ def aliked_branches(
         # every layer. The weights can stay NCHW: oneDNN reorders those once per call, cheaply.
         x = x.contiguous(memory_format=torch.channels_last)
 
-    x1 = detector.block1(x)
-    x2 = detector.block2(F.avg_pool2d(x1, 2))
-    # (4) the deformable blocks without kornia's NaN-guard copies (``aliked_blocks``)
+    # (4) the backbone's blocks: BatchNorms folded into blocks 1 and 2, the deformable blocks
+    # 3 and 4 without kornia's NaN-guard copies (``aliked_blocks``)
+    x1 = backbone_block(detector.block1, x)
+    x2 = backbone_block(detector.block2, F.avg_pool2d(x1, 2))
     x3 = backbone_block(detector.block3, F.avg_pool2d(x2, 4))
     x4 = backbone_block(detector.block4, F.avg_pool2d(x3, 4))
     projections = (detector.conv1, detector.conv2, detector.conv3, detector.conv4)
-    ys = [torch.selu(conv(xi)) for conv, xi in zip(projections, (x1, x2, x3, x4))]
+    # SELU in place on each projection's fresh output (the same values as ``torch.selu``)
+    ys = [torch.selu_(conv(xi)) for conv, xi in zip(projections, (x1, x2, x3, x4))]
     branches = AlikedBranches(ys, padder, tuple(images.shape[-2:]), channels_last)
 
     # (1) the first 1x1 layer of the score head, applied per branch before the upsampling
@@ -230,7 +234,13 @@ def aliked_branches(
     weights = first.weight.split([y.shape[1] for y in ys], dim=1)
     logits = F.conv2d(ys[0], weights[0])  # the first branch is at the padded size
     for y, w in zip(ys[1:], weights[1:]):
-        logits.add_(branches.upsample(F.conv2d(y, w)))  # in place: the same sums as ``sum``
+        projected = F.conv2d(y, w)
+        if channels_last:
+            # (3) branches 3 and 4 come NCHW out of the deformable blocks: upsampled in that
+            # layout they would be added to the channels-last logits across layouts (a strided
+            # pass); their 8-channel projections are tiny to convert
+            projected = projected.contiguous(memory_format=torch.channels_last)
+        logits.add_(branches.upsample(projected))  # in place: the same sums as ``sum``
     if first.bias is not None:  # ALIKED's has none; a bias would pass through the upsampling
         logits = logits + first.bias.view(-1, 1, 1)
     for layer in rest:

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from kornia.feature.aliked.aliked import get_patches
 from torch import Tensor, nn
 
-from .aliked_dense import AlikedBranches, sparse_rows
+from .aliked_dense import AlikedBranches, weighted_rows
 
 __all__ = ["sparse_descriptors"]
 
@@ -98,11 +98,11 @@ def sparse_descriptors(
     index = torch.stack([c for c, _ in corners], -1).flatten()  # [N*M*4]
     weight = torch.stack([w for _, w in corners], -1).flatten()
     values, inverse = branches.distinct_at(index)
-    # Each sample is a weighted sum of 4 distinct pixels: a sparse [N*M, U] matrix times them
-    # (gathering the 4 pixels of every sample and summing them took 9 ms more of the 28 ms this
-    # head saves on the bench's batch).
-    samples = sparse_rows(inverse.view(-1, 4), weight.view(-1, 4), len(values))
-    features = (samples @ values).view(n, head.n_pos, -1)  # [N,M,C]
+    # Each sample is a weighted sum of 4 distinct pixels (``weighted_rows``; gathering the 4
+    # pixels of every sample and summing them took 9 ms more of the 28 ms this head saves on
+    # the bench's batch).
+    features = weighted_rows(inverse.view(-1, 4), weight.view(-1, 4), values)
+    features = features.view(n, head.n_pos, -1)  # [N,M,C]
 
     if mask_w is not None:
         features = features * mask_w[:, :, None]

@@ -1,7 +1,8 @@
 """Weights derived from a frozen teacher's layers, made once and remade when the layers change.
 
 The packed LightGlue (``lightglue_packed``) folds a linear layer into the next one, reorders a
-layer's rows and stacks two layers that read the same input. Those derived weights are made on the
+layer's rows and stacks two layers that read the same input; ALIKED's plain blocks
+(``aliked_blocks``) fold their BatchNorms into their convolutions. Those derived weights are made on the
 first call and kept, keyed by the layer that owns them (weakly: they go with the teacher), and
 made again when one of the source parameters is replaced or changed in place: ``load_state_dict``
 copies into the parameters (their version counters move), ``.to`` or ``.double()`` replaces them
