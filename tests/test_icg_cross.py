@@ -11,21 +11,56 @@ from icg_lightning.icg import make_cross_decoder, sample_descriptors
 from icg_lightning.icg.assignment import SinkhornPotentials, log_dual_softmax, log_sinkhorn
 from icg_lightning.icg.cross import ViewTokens
 
+_LAYOUTS = [torch.contiguous_format, torch.channels_last]  # the CPU heads hand channels-last
 
-def test_sampling_hits_cell_centres_and_interpolates():
-    feats = torch.arange(8.0).view(1, 1, 2, 4)  # stride 4: image 8 x 16
+
+@pytest.mark.parametrize("layout", _LAYOUTS)
+def test_sampling_hits_cell_centres_and_interpolates(layout):
+    # two channels (the second the negative of the first), so the layouts differ in memory
+    feats = torch.arange(8.0).view(1, 1, 2, 4) * torch.tensor([1.0, -1.0]).view(1, 2, 1, 1)
+    feats = feats.contiguous(memory_format=layout)
     # cell (u=1, v=0) centre is at x = 4*1 + 1.5, y = 1.5; halfway to cell 2 is x = 7.5.
-    kpts = torch.tensor([[[5.5, 1.5], [7.5, 1.5], [5.5, 3.5], [0.0, 0.0]]])
+    kpts = torch.tensor([[[5.5, 1.5], [7.5, 1.5], [5.5, 3.5], [0.0, 0.0], [40.0, 9.0]]])
     out = sample_descriptors(feats, kpts, 4)
-    assert out.shape == (1, 4, 1)
-    # border padding: left of the first centre stays at the first value
-    assert out[0, :, 0].tolist() == pytest.approx([1.0, 1.5, 3.0, 0.0])
+    assert out.shape == (1, 5, 2)
+    # border padding: left of the first centre stays at the first value, right of the last
+    # centre (and below the last row) at the last value
+    assert out[0, :, 0].tolist() == pytest.approx([1.0, 1.5, 3.0, 0.0, 7.0])
+    assert out[0, :, 1].tolist() == pytest.approx([-1.0, -1.5, -3.0, 0.0, -7.0])
 
 
-def test_sampling_gradcheck_float64():
-    feats = torch.randn(1, 3, 3, 4, dtype=torch.float64, requires_grad=True)
+@pytest.mark.parametrize("layout", _LAYOUTS)
+def test_sampling_gradcheck_float64(layout):
+    feats = torch.randn(1, 3, 3, 4, dtype=torch.float64)
+    feats = feats.clone(memory_format=layout).requires_grad_()
     kpts = torch.tensor([[[1.3, 2.2], [9.9, 6.1], [14.0, 0.4]]], dtype=torch.float64)
     assert gradcheck(lambda f: sample_descriptors(f, kpts, 4), (feats,))
+
+
+@pytest.mark.parametrize("k", [0, 1, 57])
+def test_sampling_is_the_same_in_both_layouts(k):
+    """Channels-last maps (what ``ICGHeads`` hands on the CPU) give the NCHW descriptors and
+    feature gradients, keypoints on the borders and outside the map included."""
+    gen = torch.Generator().manual_seed(k)
+    b, c, h, w, stride = 2, 16, 5, 7, 4
+    feats = torch.randn(b, c, h, w, generator=gen)
+    kpts = torch.rand(b, k, 2, generator=gen) * torch.tensor([w * stride + 6.0, h * stride + 6.0])
+    kpts = kpts - 3.0  # some keypoints up to 3 px outside the image
+    edges = torch.tensor([[-0.5, -0.5], [w * stride - 0.5, h * stride - 0.5], [1.5, 9.5]])
+    kpts[:, : min(k, 3)] = edges[: min(k, 3)]  # the outer edges and an exact cell centre
+    out, grads = [], []
+    for layout in _LAYOUTS:
+        leaf = feats.clone(memory_format=layout).requires_grad_()
+        desc = sample_descriptors(leaf, kpts, stride)
+        (desc * torch.linspace(-1, 1, c)).sum().backward()
+        out.append(desc)
+        # K = 0: the empty output does not reach the map (grad None)
+        grads.append(torch.zeros_like(feats) if leaf.grad is None else leaf.grad)
+    assert out[0].shape == out[1].shape == (b, k, c)
+    torch.testing.assert_close(out[1], out[0], rtol=0, atol=1e-6)
+    torch.testing.assert_close(grads[1], grads[0], rtol=0, atol=1e-6)
+    if k:
+        assert grads[0].abs().sum() > 0
 
 
 def _inputs(b=2, k=6, n=5, c=8, seed=0):

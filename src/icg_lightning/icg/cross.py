@@ -73,6 +73,12 @@ def sample_descriptors(feats: Tensor, keypoints: Tensor, stride: int) -> Tensor:
     the left edge (``x = -0.5``) of the image, hence ``g = 2 (x + 0.5) / (s w) - 1``.
     ``padding_mode="border"`` keeps keypoints in the outer half cell from mixing with zeros.
 
+    Any memory layout: on the CPU ``ICGHeads`` hands channels-last maps, for which
+    ``grid_sample`` forward + backward is cheaper (the bench's batch, 2 views of
+    4 x 128 x 32 x 64 with 187 keypoints per image, 2 threads, 200 rounds in turn, medians:
+    9.0 ms against 15.2 ms NCHW). A gather of the 4 neighbour pixel rows of the channels-last
+    map was tried instead and gave 8.4 ms, a gain within the spread, so it was not kept.
+
     Args:
         feats: ``[B, C, h, w]`` features at stride ``s``.
         keypoints: ``[B, K, 2]`` (x, y) in input pixels.

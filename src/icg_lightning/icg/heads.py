@@ -175,6 +175,12 @@ class ICGHeads(nn.Module):
             ``interest_fraction``, the positive fraction of the ``L_intra`` target).
         """
         f_l, f_r = unary_l, unary_r
+        if f_l.device.type == "cpu":
+            # One conversion for both decoders: the intra decoder's convolutions run NHWC on the
+            # CPU anyway, and ``grid_sample`` (``sample_descriptors``) is cheaper there on
+            # channels-last maps; the values are the same (``tests/test_icg_cross.py``).
+            f_l = f_l.contiguous(memory_format=torch.channels_last)
+            f_r = f_r.contiguous(memory_format=torch.channels_last)
         losses: dict[str, Tensor] = {}
         stats: dict[str, Tensor] = {}
         if self.intra is not None:
