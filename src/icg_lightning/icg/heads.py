@@ -175,10 +175,12 @@ class ICGHeads(nn.Module):
             ``interest_fraction``, the positive fraction of the ``L_intra`` target).
         """
         f_l, f_r = unary_l, unary_r
-        if f_l.device.type == "cpu":
+        if f_l.device.type == "cpu" and self.intra is not None:
             # One conversion for both decoders: the intra decoder's convolutions run NHWC on the
-            # CPU anyway, and ``grid_sample`` (``sample_descriptors``) is cheaper there on
-            # channels-last maps; the values are the same (``tests/test_icg_cross.py``).
+            # CPU anyway, and the cross decoder's ``grid_sample`` is cheaper on channels-last
+            # maps (both views of the bench's batch, forward + backward: 9.0 against 15.2 ms;
+            # the same values, ``tests/test_icg_cross.py``). Without the intra decoder the
+            # conversion would cost more than it saves (16.8 against 15.4 ms with it).
             f_l = f_l.contiguous(memory_format=torch.channels_last)
             f_r = f_r.contiguous(memory_format=torch.channels_last)
         losses: dict[str, Tensor] = {}

@@ -40,8 +40,7 @@ maps are identical, keypoints within 2e-5 px and the assignment within 1e-4
    upsampling, so that it and the in-place sum into the channels-last logits run in one layout
    (rounding only). With these ``aliked_branches`` took 66.8 against 74.2 ms on the bench's
    batch size (one process, the two in turn, 30 calls, medians; 99.9 against 108.2 ms in a
-   later, slower run); score map within 5e-6 of the code
-   before, branch maps within 2e-5.
+   later, slower run); score map within 5e-6 of the code before, branch maps within 2e-5.
 
 The teacher no longer builds the dense feature map at all: ``aliked_branches`` stops at the
 four branch maps (``AlikedBranches``) and the score map, and the descriptor head reads the

@@ -23,7 +23,7 @@ Three rewrites of the layers' linear algebra, each the same function summed in a
 - the attention output's projection (``out_proj`` / ``to_out``) is folded into the FFN's first
   layer, which reads it next (``_feed_forward``): 18 fewer ``[T,256]x[256,256]`` products;
 - ``Wqkv``'s rows are reordered so that the queries and keys come out as two blocks, rotated
-  together (``_rotate``: in float32 / float64 as one complex product instead of kornia's
+  together (``_RotaryEncoding.rotate``: in float32 / float64 as one complex product instead of kornia's
   ``apply_cached_rotary_emb``, bit for bit the same values; on 2 threads and 1,153 tokens
   0.08 against 0.41 ms a layer, AMD EPYC, medians of 100);
 - the cross block's ``to_qk`` and ``to_v`` run as one layer (the 9 layers' 81 linear layers
