@@ -32,7 +32,6 @@ from icg_lightning.teachers.aliked_blocks import backbone_block
 from icg_lightning.teachers.aliked_dense import aliked_branches, aliked_dense_maps
 from icg_lightning.teachers.aliked_keypoints import dkd_keypoints
 from icg_lightning.teachers.aliked_sparse import sparse_descriptors
-from icg_lightning.teachers.frozen_linear import FrozenLinear, onednn_available
 from icg_lightning.teachers.superglue import log_optimal_transport
 from icg_lightning.teachers.superpoint import superpoint_nms
 
@@ -514,65 +513,6 @@ def test_derived_weights_are_remade_when_their_layers_change():
     layer.double()
     assert derived(layer, doubled, layer)[0].dtype == torch.float64 and len(calls) == 3
     assert first.requires_grad is False  # made without autograd
-
-
-@pytest.mark.skipif(not onednn_available(), reason="this PyTorch has no oneDNN linear")
-def test_frozen_linear_is_f_linear_up_to_rounding_and_falls_back():
-    """``FrozenLinear`` on float32 CPU inputs (2-D, 3-D, transposed, no bias) is ``F.linear``
-    up to float32 rounding; where it cannot use oneDNN (an input that needs a gradient,
-    autocast, float64 weights) it IS ``F.linear``: same values, gradient, dtype."""
-    import torch.nn.functional as F
-
-    gen = torch.Generator().manual_seed(0)
-    weight, bias = torch.randn(96, 160, generator=gen) / 12, torch.randn(96, generator=gen)
-    layer = FrozenLinear.of(weight, bias)
-    assert layer.packed is not None and layer.packed.is_mkldnn
-    x = torch.randn(2, 37, 160, generator=gen)
-    inputs = {"3-D": x, "2-D": x[0], "transposed": x[0].t().contiguous().t()}
-    with torch.no_grad():
-        for name, value in inputs.items():
-            ours, theirs = layer(value), F.linear(value, weight, bias)
-            assert ours.shape == theirs.shape, name
-            torch.testing.assert_close(ours, theirs, atol=2e-6, rtol=1e-6)
-            exact = F.linear(value.double(), weight.double(), bias.double())
-            assert (ours.double() - exact).abs().max() < 1e-5, name
-        no_bias = FrozenLinear.of(weight)
-        torch.testing.assert_close(no_bias(x), F.linear(x, weight), atol=2e-6, rtol=1e-6)
-    needs_grad = x.clone().requires_grad_()
-    ours = layer(needs_grad)
-    assert ours.grad_fn is not None and torch.equal(ours, F.linear(x, weight, bias))
-    ours.sum().backward()
-    torch.testing.assert_close(needs_grad.grad, weight.sum(0).expand_as(x), atol=1e-5, rtol=0)
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        mixed = layer(x)
-        assert mixed.dtype == torch.bfloat16 and torch.equal(mixed, F.linear(x, weight, bias))
-    wide = FrozenLinear.of(weight.double(), bias.double())
-    assert wide.packed is None
-    assert torch.equal(wide(x.double()), F.linear(x.double(), weight.double(), bias.double()))
-
-
-@pytest.mark.skipif(not onednn_available(), reason="this PyTorch has no oneDNN linear")
-def test_teacher_linear_layers_run_through_onednn(aliked, motorcycle, monkeypatch):
-    """The teacher's frozen linear layers (LightGlue's 3 products a block, the descriptor head's
-    4) take the packed path on the CPU: every ``FrozenLinear`` call of a detect + match has a
-    packed weight and a float32 input without autograd."""
-    from icg_lightning.teachers import frozen_linear
-
-    calls = []
-    original = frozen_linear.FrozenLinear.__call__
-
-    def spy(self, x):
-        calls.append(self.packed is not None and self._packed_path(x))
-        return original(self, x)
-
-    monkeypatch.setattr(frozen_linear.FrozenLinear, "__call__", spy)
-    left, right, _ = motorcycle
-    images = torch.cat([left[..., 100:196, 200:360], right[..., 100:196, 180:340]])
-    with torch.no_grad():
-        f0, f1 = aliked.detect(images)
-        aliked.match_pairs([(f0, f1)], (96, 160))
-    layers = len(aliked.matcher.transformers)
-    assert len(calls) == 4 + 6 * layers and all(calls), calls
 
 
 def test_packed_lightglue_follows_a_changed_matcher(aliked, motorcycle):

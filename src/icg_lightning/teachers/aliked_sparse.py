@@ -15,9 +15,7 @@ ALIKED's), the offset network, the offsets' clamp at a quarter of the long side,
 (``grid_sample``'s bilinear weights with ``align_corners=True`` and zeros outside, restated on
 the gathered neighbours), the optional DCNv2 mask, ``sf_conv``, the aggregation and the final
 normalisation. All keypoints of all images go through each step together (kornia loops over
-the images), since every step after the sampling works on each keypoint alone. The head's four
-layers are matrix products on those rows, run as ``FrozenLinear`` (``frozen_linear``: oneDNN on
-weights packed once, on the CPU in float32).
+the images), since every step after the sampling works on each keypoint alone.
 
 The descriptors equal kornia's up to rounding (``tests/test_teachers.py``, against ``SDDH`` on
 the dense map, with keypoints at the border and an image with one keypoint).
@@ -25,16 +23,12 @@ the dense map, with keypoints at the border and an image with one keypoint).
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import torch
 import torch.nn.functional as F
 from kornia.feature.aliked.aliked import get_patches
 from torch import Tensor, nn
 
 from .aliked_dense import AlikedBranches, weighted_rows
-from .derived import derived
-from .frozen_linear import FrozenLinear
 
 __all__ = ["sparse_descriptors"]
 
@@ -78,10 +72,10 @@ def sparse_descriptors(
     patch = branches.at((window + first_pixel).flatten()).view(n, k * k, -1)
     patch = patch.transpose(1, 2).flatten(1)  # [N, C*k*k], the order of the conv's weights
 
-    layers = derived(head, _head_layers, head)  # the head's layers, packed for the CPU
-    gate = head.offset_conv[1]
-    offset = gate(layers.offset(patch)[:, :, None, None]).flatten(1)
-    offset = layers.offset_1x1(offset)
+    conv_offset, gate, conv_offset_1x1 = head.offset_conv
+    offset = F.linear(patch, conv_offset.weight.flatten(1), conv_offset.bias)
+    offset = gate(offset[:, :, None, None]).flatten(1)
+    offset = F.linear(offset, conv_offset_1x1.weight.flatten(1), conv_offset_1x1.bias)
     offset = offset.clamp(-max_offset, max_offset)
     mask_w = None
     if head.mask:
@@ -112,34 +106,9 @@ def sparse_descriptors(
 
     if mask_w is not None:
         features = features * mask_w[:, :, None]
-    features = torch.selu_(layers.sf_conv(features))
+    features = torch.selu_(F.linear(features, head.sf_conv.weight.flatten(1), head.sf_conv.bias))
     if not head.conv2d:
-        descriptors = layers.aggregate(features.flatten(1))
+        descriptors = features.flatten(1) @ head.agg_weights.flatten(0, 1)
     else:
-        descriptors = layers.aggregate(features.transpose(1, 2).flatten(1))
+        descriptors = F.linear(features.transpose(1, 2).flatten(1), head.convM.weight.flatten(1))
     return list(F.normalize(descriptors, p=2.0, dim=1).split(counts))
-
-
-class _HeadLayers(NamedTuple):
-    """The head's layers as linear maps of a keypoint's gathered values (``FrozenLinear``)."""
-
-    offset: FrozenLinear  # the K x K offset convolution on the window, flattened
-    offset_1x1: FrozenLinear
-    sf_conv: FrozenLinear  # the 1x1 convolution of each sample
-    aggregate: FrozenLinear  # the M samples to one descriptor (``agg_weights`` or ``convM``)
-
-
-def _head_layers(head: nn.Module) -> _HeadLayers:
-    """The ``derived`` build of :class:`_HeadLayers` from kornia's ``SDDH``."""
-    conv_offset, _, conv_offset_1x1 = head.offset_conv
-    if not head.conv2d:
-        # ``x @ A`` with ``A = agg_weights.flatten(0, 1)`` ``[M*C, dim]`` is ``F.linear(x, A^T)``
-        aggregate = FrozenLinear.of(head.agg_weights.flatten(0, 1).t().contiguous())
-    else:
-        aggregate = FrozenLinear.of(head.convM.weight.flatten(1))
-    return _HeadLayers(
-        FrozenLinear.of(conv_offset.weight.flatten(1), conv_offset.bias),
-        FrozenLinear.of(conv_offset_1x1.weight.flatten(1), conv_offset_1x1.bias),
-        FrozenLinear.of(head.sf_conv.weight.flatten(1), head.sf_conv.bias),
-        aggregate,
-    )

@@ -2,8 +2,7 @@
 
 The packed LightGlue (``lightglue_packed``) folds a linear layer into the next one, reorders a
 layer's rows and stacks two layers that read the same input; ALIKED's plain blocks
-(``aliked_blocks``) fold their BatchNorms into their convolutions; the frozen linear layers keep
-a copy packed for oneDNN (``frozen_linear``). Those derived weights are made on the
+(``aliked_blocks``) fold their BatchNorms into their convolutions. Those derived weights are made on the
 first call and kept, keyed by the layer that owns them (weakly: they go with the teacher), and
 made again when one of the source parameters is replaced or changed in place: ``load_state_dict``
 copies into the parameters (their version counters move), ``.to`` or ``.double()`` replaces them
@@ -14,7 +13,6 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Callable
-from typing import TypeVar
 
 import torch
 from torch import Tensor, nn
@@ -22,14 +20,15 @@ from torch import Tensor, nn
 __all__ = ["derived"]
 
 _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-Built = TypeVar("Built")
 
 
 def _stamp(tensors: list[Tensor]) -> tuple:
     return tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
 
 
-def derived(owner: nn.Module, build: Callable[..., Built], *layers: nn.Module) -> Built:
+def derived(
+    owner: nn.Module, build: Callable[..., tuple[Tensor, ...]], *layers: nn.Module
+) -> tuple[Tensor, ...]:
     """``build(*layers)``, computed without autograd and kept for ``owner`` until a parameter or
     buffer of ``layers`` changes. ``build`` must depend on nothing else (one ``build`` per
     ``owner``)."""

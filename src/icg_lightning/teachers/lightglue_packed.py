@@ -30,8 +30,7 @@ Three rewrites of the layers' linear algebra, each the same function summed in a
   become 54 calls).
 
 The derived weights are made once and remade when the matcher's parameters change
-(``teachers.derived``), each as a ``FrozenLinear``: on the CPU in float32 the products run
-through oneDNN on weights packed once (``frozen_linear``; the FFN's second layer too). On the bench's batch (4 pairs, 784-821 keypoints in all, 2 CPU threads)
+(``teachers.derived``). On the bench's batch (4 pairs, 784-821 keypoints in all, 2 CPU threads)
 the 4 pairs took 0.104-0.106 s against 0.112-0.115 s before them (two processes, each
 timing both in turn, medians of 20 calls). The result moves by rounding only: on the test's
 Motorcycle pairs it is 1.6e-5 from kornia's forward in float64, kornia's own float32 result
@@ -48,6 +47,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from kornia.feature.lightglue import (
     LightGlue,
     apply_cached_rotary_emb,
@@ -57,7 +57,6 @@ from kornia.feature.lightglue import (
 from torch import Tensor, nn
 
 from .derived import derived
-from .frozen_linear import FrozenLinear, frozen_linear_of
 
 __all__ = ["packed_log_assignments"]
 
@@ -164,8 +163,8 @@ class _RotaryEncoding:
 
 def _self_block(block, x: Tensor, encoding: _RotaryEncoding, segment: list[slice]) -> Tensor:
     """kornia's ``SelfBlock.forward`` on packed tokens ``x`` ``[1,T,D]``, attention per image."""
-    qkv_proj = derived(block.Wqkv, _grouped_qkv, block.Wqkv)
-    qkv = qkv_proj(x).unflatten(-1, (3, block.num_heads, -1)).permute(2, 0, 3, 1, 4)
+    weight, bias = derived(block.Wqkv, _grouped_qkv, block.Wqkv)
+    qkv = F.linear(x, weight, bias).unflatten(-1, (3, block.num_heads, -1)).permute(2, 0, 3, 1, 4)
     q, k = encoding.rotate(qkv[:2])  # q and k rotated together
     v = qkv[2]  # each [1,H,T,head_dim]
     context = torch.cat(
@@ -176,8 +175,8 @@ def _self_block(block, x: Tensor, encoding: _RotaryEncoding, segment: list[slice
 
 def _cross_block(block, x: Tensor, segment: list[slice], pairs: int) -> Tensor:
     """kornia's ``CrossBlock.forward`` on packed tokens, attention within each pair."""
-    qk_v_proj = derived(block.to_qk, _stacked_qk_v, block.to_qk, block.to_v)
-    qk, v = qk_v_proj(x).unflatten(-1, (2, block.heads, -1)).unbind(-3)
+    weight, bias = derived(block.to_qk, _stacked_qk_v, block.to_qk, block.to_v)
+    qk, v = F.linear(x, weight, bias).unflatten(-1, (2, block.heads, -1)).unbind(-3)
     qk, v = qk.transpose(1, 2), v.transpose(1, 2)  # [1,H,T,head_dim]
     messages: list[Tensor] = [qk] * (2 * pairs)  # placeholders, every one is replaced
     for p in range(pairs):
@@ -196,33 +195,34 @@ def _feed_forward(ffn: nn.Sequential, merge: nn.Linear, x: Tensor, context: Tens
     product instead of that and a ``[T,256]x[256,256]`` one. The same function, summed in
     another order. ``context`` is the attention output ``[1,H,T,head_dim]`` before ``merge``.
     """
-    first = derived(ffn[0], _merged_ffn_input, ffn[0], merge)
+    weight, bias = derived(ffn[0], _merged_ffn_input, ffn[0], merge)
     joined = torch.cat([x, context.transpose(1, 2).flatten(start_dim=-2)], -1)
-    norm, activation, last = ffn[1:]
-    return derived(last, frozen_linear_of, last)(activation(norm(first(joined))))
+    hidden = F.linear(joined, weight, bias)
+    for layer in ffn[1:]:
+        hidden = layer(hidden)
+    return hidden
 
 
-def _merged_ffn_input(first: nn.Linear, merge: nn.Linear) -> FrozenLinear:
+def _merged_ffn_input(first: nn.Linear, merge: nn.Linear) -> tuple[Tensor, Tensor]:
     """``[W_x, W_m W_o]`` and ``b + W_m b_o`` (``_feed_forward``)."""
     w_x, w_m = first.weight.split([first.in_features - merge.out_features, merge.out_features], 1)
     # the products in float64, so that each folded weight is the rounding of its exact value
     w_m = w_m.double()
     folded = (w_m @ merge.weight.double()).to(w_x.dtype)
-    bias = (first.bias.double() + w_m @ merge.bias.double()).to(first.bias.dtype)
-    return FrozenLinear.of(torch.cat([w_x, folded], 1), bias)
+    return torch.cat([w_x, folded], 1), (first.bias.double() + w_m @ merge.bias.double()).to(
+        first.bias.dtype
+    )
 
 
-def _grouped_qkv(wqkv: nn.Linear) -> FrozenLinear:
+def _grouped_qkv(wqkv: nn.Linear) -> tuple[Tensor, Tensor]:
     """``Wqkv``'s output rows reordered from (head, channel, q/k/v) to (q/k/v, head, channel):
     the same values, with the queries and the keys each one contiguous block (a permutation of
     rows, so every output is the same dot product as before)."""
     order = torch.arange(wqkv.out_features, device=wqkv.weight.device)
     order = order.view(-1, 3).t().reshape(-1)  # new row i*D + j reads old row 3*j + i
-    return FrozenLinear.of(wqkv.weight[order], wqkv.bias[order])
+    return wqkv.weight[order], wqkv.bias[order]
 
 
-def _stacked_qk_v(to_qk: nn.Linear, to_v: nn.Linear) -> FrozenLinear:
+def _stacked_qk_v(to_qk: nn.Linear, to_v: nn.Linear) -> tuple[Tensor, Tensor]:
     """The cross block's two projections of the same tokens as one layer."""
-    return FrozenLinear.of(
-        torch.cat([to_qk.weight, to_v.weight]), torch.cat([to_qk.bias, to_v.bias])
-    )
+    return torch.cat([to_qk.weight, to_v.weight]), torch.cat([to_qk.bias, to_v.bias])
