@@ -335,6 +335,12 @@ def test_folded_plain_blocks_equal_kornias_up_to_rounding(aliked, motorcycle):
         torch.testing.assert_close(
             backbone_block(changed, images), changed(images), atol=2e-5, rtol=1e-5
         )
+        plain = torch.nn.BatchNorm2d(changed.bn1.num_features, affine=False).eval()
+        plain.load_state_dict(changed.bn1.state_dict(), strict=False)  # statistics only
+        changed.bn1 = plain  # a BatchNorm without gamma / beta folds too
+        torch.testing.assert_close(
+            backbone_block(changed, images), changed(images), atol=2e-5, rtol=1e-5
+        )
     with torch.no_grad():
         x3_in = torch.nn.functional.avg_pool2d(want2, 4)
     for block, x in ((detector.block2, pooled), (detector.block3, x3_in)):

@@ -77,8 +77,12 @@ def _fold_batch_norms(block: nn.Module) -> tuple[Tensor, ...]:
     """``(W1, b1, W2, b2)``: each of the block's convolutions with its BatchNorm folded in."""
     folded: list[Tensor] = []
     for conv, bn in ((block.conv1, block.bn1), (block.conv2, block.bn2)):
-        scale = bn.weight.double() / (bn.running_var.double() + bn.eps).sqrt()
-        shift = bn.bias.double() - bn.running_mean.double() * scale
+        scale = (bn.running_var.double() + bn.eps).rsqrt()
+        if bn.affine:  # without affine parameters the BatchNorm is gamma = 1, beta = 0
+            scale = scale * bn.weight.double()
+        shift = -bn.running_mean.double() * scale
+        if bn.affine:
+            shift = shift + bn.bias.double()
         if conv.bias is not None:
             shift = shift + conv.bias.double() * scale
         weight = conv.weight.double() * scale.view(-1, 1, 1, 1)
