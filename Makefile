@@ -7,7 +7,7 @@ TORCH  ?= torch==2.13.0
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: install train test test-full lint format bench speed clean
+.PHONY: install train test test-full lint format bench speed mkl-intel-path clean
 
 install: $(STAMP)
 
@@ -42,6 +42,10 @@ bench: $(STAMP)
 	$(PY) -m icg_lightning.bench $(ARGS)
 
 speed: bench # the bench's module is icg_lightning.speed
+
+# MKL's Intel kernels on AMD CPUs (README, Speed): use with LD_PRELOAD=$$PWD/$(VENV)/lib/libmkl_intel_path.so
+mkl-intel-path: $(STAMP)
+	$(CC) -shared -fPIC -O2 -o $(VENV)/lib/libmkl_intel_path.so experiments/cpu/mkl_intel_path.c
 
 clean:
 	rm -rf logs outputs multirun .pytest_cache

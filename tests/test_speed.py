@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -85,6 +86,7 @@ def test_json_record_has_every_field(speed_run):
     machine = record["machine"]
     assert machine["threads"] == 1 and machine["torch"] == torch.__version__
     assert machine["cpu"] and machine["device"] == "cpu" and machine["device_name"]
+    assert machine["mkl_code_path"] == _expected_mkl_code_path()
     assert record["settings"]["teacher"]["max_keypoints"] == 16
     assert record["settings"]["teacher"]["matcher_precision"] == "32-true"
     assert record["settings"]["teacher"]["resize"] is None
@@ -159,7 +161,79 @@ def test_markdown_block_is_appended_and_names_the_machine(speed_run):
     cost = record["models"]["gwcnet_cpu"]["train_step"]["heads_cost"]["icg_cached"]
     assert f"- the heads' cost in the cached step, from the parts: {cost['total_s']:.3f} s" in block
     assert "- CPU allocator: freed memory kept for reuse (`keep_freed_memory`)" in block
+    mkl_line = {
+        "intel": "- MKL: its Intel code path\n",
+        "generic": "- MKL: its generic code path (not an Intel CPU to MKL; README, Speed)\n",
+        None: None,
+    }[_expected_mkl_code_path()]
+    assert mkl_line is None or mkl_line in block
+    assert block.count("- MKL: ") == (mkl_line is not None)
     assert block.strip() in stdout  # the command prints the same block
+
+
+def _cpu_vendor() -> str | None:
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return None
+    return next(
+        (line.split(":", 1)[1].strip() for line in lines if line.startswith("vendor_id")), None
+    )
+
+
+def _expected_mkl_code_path() -> str | None:
+    """What ``mkl_code_path`` must say here: MKL's check answers for the CPU's vendor, unless
+    this process runs with the README's answer preloaded."""
+    if not torch.backends.mkl.is_available() or sys.platform != "linux" or _cpu_vendor() is None:
+        return None
+    if "mkl_intel_path" in os.environ.get("LD_PRELOAD", ""):
+        return "intel"
+    return "intel" if _cpu_vendor() == "GenuineIntel" else "generic"
+
+
+_MKL_PROBE = """
+import sys, torch
+from icg_lightning.speed import mkl_code_path
+torch.manual_seed(0)
+a, b = torch.randn(300, 200), torch.randn(200, 100)
+torch.save({"path": mkl_code_path(), "mm": a @ b, "exp": torch.randn(5000).exp()}, sys.argv[1])
+"""
+
+
+@pytest.mark.skipif(_expected_mkl_code_path() is None, reason="torch with MKL on Linux")
+def test_mkl_intel_path_answer_takes_mkl_intel_kernels_with_the_same_results(tmp_path):
+    """The README's recipe: the shim of ``experiments/cpu/mkl_intel_path.c``, preloaded, makes
+    MKL's vendor checks say Intel (``mkl_code_path``) and MKL take its vector kernels (its
+    verbose mode says which), and products and exponentials move by rounding only."""
+    compiler = shutil.which(os.environ.get("CC", "cc"))
+    if compiler is None:
+        pytest.skip("no C compiler")
+    shim = tmp_path / "libmkl_intel_path.so"
+    source = Path(__file__).parents[1] / "experiments" / "cpu" / "mkl_intel_path.c"
+    subprocess.run([compiler, "-shared", "-fPIC", "-O2", "-o", shim, source], check=True)
+    results, kernels = {}, {}
+    for name, preload in (("plain", ""), ("shim", str(shim))):
+        env = {**os.environ, "LD_PRELOAD": preload, "OMP_NUM_THREADS": "1", "MKL_VERBOSE": "1"}
+        out = tmp_path / f"{name}.pt"
+        done = subprocess.run(
+            [sys.executable, "-c", _MKL_PROBE, out], env=env, check=True, capture_output=True
+        )
+        results[name] = torch.load(out)
+        # MKL's verbose mode names the kernels it took in its first line
+        kernels[name] = next(
+            line for line in done.stdout.decode().splitlines() if "MKL_VERBOSE" in line
+        )
+    assert results["shim"]["path"] == "intel"
+    vendor_answer = "intel" if _cpu_vendor() == "GenuineIntel" else "generic"
+    assert results["plain"]["path"] == vendor_answer
+    if " avx2 " in Path("/proc/cpuinfo").read_text():
+        assert "Advanced Vector Extensions" in kernels["shim"], kernels
+    if vendor_answer == "generic":
+        assert "Advanced Vector Extensions" not in kernels["plain"], kernels
+    for key in ("mm", "exp"):
+        torch.testing.assert_close(
+            results["shim"][key], results["plain"][key], rtol=1e-5, atol=1e-5
+        )
 
 
 def test_timing_stats_quartiles():

@@ -492,8 +492,41 @@ def _train(net: nn.Module, cfg: DictConfig, device: torch.device) -> dict[str, A
 
 
 # ---------------------------------------------------------------------------------- record
+def mkl_code_path() -> str | None:
+    """Which of its kernels torch's MKL runs: ``"intel"`` or ``"generic"``; ``None`` if unknown.
+
+    MKL (torch's float32 matrix products and some element-wise functions on the CPU) takes its
+    tuned kernels only where its two checks ``mkl_serv_intel_cpu_true`` and
+    ``mkl_serv_intel_cpu`` say the CPU is Intel's, and generic ones elsewhere: on the AMD EPYC
+    of README's figures a product of the teacher's shapes ran at 106-113 GFLOP/s (medians)
+    against 152-164 with both checks answered by ``experiments/cpu/mkl_intel_path.c`` (README, Speed,
+    "MKL on AMD CPUs"). They are asked as MKL's own calls resolve them: first in the process's
+    global symbols (where an ``LD_PRELOAD``-ed answer sits), then in ``libtorch_cpu.so``. An
+    answer loaded after MKL's first call would be reported but not seen by MKL (only a preload
+    is sure to come first). ``None`` without MKL, off Linux, or where a check is not found
+    (another torch build).
+    """
+    if not torch.backends.mkl.is_available() or sys.platform != "linux":
+        return None
+    torch_cpu = Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"
+    answers = []
+    for name in ("mkl_serv_intel_cpu_true", "mkl_serv_intel_cpu"):
+        for load in (lambda: ctypes.CDLL(None), lambda: ctypes.CDLL(str(torch_cpu))):
+            try:
+                check = getattr(load(), name)
+            except (OSError, AttributeError):
+                continue
+            check.argtypes, check.restype = [], ctypes.c_int
+            answers.append(bool(check()))
+            break
+        else:
+            return None
+    return "intel" if all(answers) else "generic"
+
+
 def machine_info(device: torch.device) -> dict[str, Any]:
-    """CPU model (``/proc/cpuinfo``), cores, torch threads and version, the device's name."""
+    """CPU model (``/proc/cpuinfo``), cores, torch threads and version, the device's name, and
+    :func:`mkl_code_path`."""
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -511,6 +544,7 @@ def machine_info(device: torch.device) -> dict[str, Any]:
         "python": platform.python_version(),
         "device": str(device),
         "device_name": name,
+        "mkl_code_path": mkl_code_path(),
     }
 
 
@@ -616,6 +650,15 @@ def run_speed(cfg: DictConfig, command: str | None = None) -> dict[str, Any]:
     return record
 
 
+def _mkl_line(code_path: str | None) -> list[str]:
+    """The machine's MKL line of a bench block (none where the code path is unknown)."""
+    if code_path == "intel":
+        return ["- MKL: its Intel code path"]
+    if code_path == "generic":
+        return ["- MKL: its generic code path (not an Intel CPU to MKL; README, Speed)"]
+    return []
+
+
 _ARM_NAMES = {"none": "`icg=none`", "icg": "ICG", "icg_cached": "ICG, teacher cached"}
 
 
@@ -634,6 +677,7 @@ def markdown_block(record: dict[str, Any]) -> str:
         "",
         f"- machine: {m['cpu']}, {m['cores']} cores, {m['threads']} torch threads, "
         f"device `{m['device']}` ({m['device_name']}), torch {m['torch']}, Python {m['python']}",
+        *_mkl_line(m.get("mkl_code_path")),
         f"- fast paths: precision `{fast['precision']}`, channels_last "
         f"{'on' if fast['channels_last'] else 'off'}, compile {'on' if fast['compile'] else 'off'}",
         f"- {s['warmup']} warm-up + {s['repeats']} timed calls each; seconds as median "
