@@ -181,12 +181,14 @@ def _cpu_vendor() -> str | None:
     )
 
 
-def _expected_mkl_code_path() -> str | None:
-    """What ``mkl_code_path`` must say here: MKL's check answers for the CPU's vendor, unless
-    this process runs with the README's answer preloaded."""
+def _expected_mkl_code_path(preload: str | None = None) -> str | None:
+    """What ``mkl_code_path`` must say in a process preloading ``preload`` (this process's
+    ``LD_PRELOAD`` if ``None``): MKL's checks answer for the CPU's vendor, unless the README's
+    answer is preloaded."""
     if not torch.backends.mkl.is_available() or sys.platform != "linux" or _cpu_vendor() is None:
         return None
-    if "mkl_intel_path" in os.environ.get("LD_PRELOAD", ""):
+    preload = os.environ.get("LD_PRELOAD", "") if preload is None else preload
+    if "mkl_intel_path" in preload:
         return "intel"
     return "intel" if _cpu_vendor() == "GenuineIntel" else "generic"
 
@@ -224,11 +226,10 @@ def test_mkl_intel_path_answer_takes_mkl_intel_kernels_with_the_same_results(tmp
             line for line in done.stdout.decode().splitlines() if "MKL_VERBOSE" in line
         )
     assert results["shim"]["path"] == "intel"
-    vendor_answer = "intel" if _cpu_vendor() == "GenuineIntel" else "generic"
-    assert results["plain"]["path"] == vendor_answer
+    assert results["plain"]["path"] == _expected_mkl_code_path(preload="")
     if " avx2 " in Path("/proc/cpuinfo").read_text():
         assert "Advanced Vector Extensions" in kernels["shim"], kernels
-    if vendor_answer == "generic":
+    if results["plain"]["path"] == "generic":
         assert "Advanced Vector Extensions" not in kernels["plain"], kernels
     for key in ("mm", "exp"):
         torch.testing.assert_close(

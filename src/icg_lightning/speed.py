@@ -508,19 +508,20 @@ def mkl_code_path() -> str | None:
     """
     if not torch.backends.mkl.is_available() or sys.platform != "linux":
         return None
-    torch_cpu = Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"
+    try:  # in the order MKL's own calls resolve the checks
+        libraries = [
+            ctypes.CDLL(None),
+            ctypes.CDLL(str(Path(torch.__file__).parent / "lib" / "libtorch_cpu.so")),
+        ]
+    except OSError:
+        return None
     answers = []
     for name in ("mkl_serv_intel_cpu_true", "mkl_serv_intel_cpu"):
-        for load in (lambda: ctypes.CDLL(None), lambda: ctypes.CDLL(str(torch_cpu))):
-            try:
-                check = getattr(load(), name)
-            except (OSError, AttributeError):
-                continue
-            check.argtypes, check.restype = [], ctypes.c_int
-            answers.append(bool(check()))
-            break
-        else:
+        check = next((getattr(lib, name) for lib in libraries if hasattr(lib, name)), None)
+        if check is None:
             return None
+        check.argtypes, check.restype = [], ctypes.c_int
+        answers.append(bool(check()))
     return "intel" if all(answers) else "generic"
 
 
