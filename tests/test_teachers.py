@@ -895,3 +895,32 @@ def test_configs_match_constructors():
         options = set(cfg) - {"_target_"}
         assert options <= set(inspect.signature(cls).parameters), path.name
     assert OmegaConf.load(CONF / "aliked_lightglue.yaml").max_keypoints == 512
+
+
+def test_the_module_runs_the_teacher_in_inference_mode_and_hands_out_ordinary_tensors():
+    """``StereoLitModule.run_teacher`` runs the teacher under ``torch.inference_mode`` (cheaper
+    per operation than ``no_grad``): the same outputs bit for bit, cloned into tensors that the
+    ICG losses can save for their backward, and the teacher's kept derived weights
+    (``teachers.derived``) ordinary tensors even when made there."""
+    from icg_lightning.models.tiny_example import TinyStereo
+    from icg_lightning.module import StereoLitModule
+    from icg_lightning.teachers import derived
+
+    batch = make_motorcycle_batch()
+    teacher = AlikedLightGlue(max_keypoints=64)  # fresh: its derived weights are made below
+    net = TinyStereo()
+    module = StereoLitModule(net, teacher=teacher, icg=ICGHeads(net.feature_channels)).train()
+    out = module.run_teacher(batch["left"], batch["right"])
+    assert set(out) == FIELDS
+    assert not any(value.is_inference() for value in out.values())
+    kept = [t for owner, (_, tensors) in derived._CACHE.items() for t in tensors]
+    assert kept and not any(t.is_inference() for t in kept)
+    with torch.no_grad():
+        plain = teacher(batch["left"], batch["right"])
+    for key in FIELDS:
+        assert torch.equal(out[key], plain[key]), key
+    # A training step reads them: the losses' backward saves the teacher's targets.
+    losses, _, _ = module.compute_losses(batch)
+    assert {"intra", "cross_soft", "cross_hard"} <= set(losses)
+    losses["total"].backward()
+    assert all(p.grad is not None for p in module.icg.parameters())

@@ -149,11 +149,23 @@ class StereoLitModule(pl.LightningModule):
         return self._teacher[0] if self._teacher else None
 
     def run_teacher(self, left: Tensor, right: Tensor) -> dict[str, Tensor]:
+        """The frozen teacher's outputs for a batch (the teacher contract, ``teachers/base.py``).
+
+        The teacher runs under ``torch.inference_mode``: its several thousand small operations
+        per call skip autograd's view and version bookkeeping, which ``no_grad`` still does.
+        The same values bit for bit; on the bench's batch (2 CPU threads, AMD EPYC, 40 calls
+        each in turn, four processes) round by round 0.966 / 0.977 / 0.992 / 0.998 of the time
+        under ``no_grad`` (medians 219-290 against 222-306 ms): a small gain. Tensors made
+        under inference mode cannot be saved for a backward pass, and the ICG losses multiply
+        the teacher's targets with the student's outputs, so the outputs are cloned into
+        ordinary tensors (about 5 MB at the default: 0.16 ms).
+        """
         teacher = self.teacher
         if next(teacher.parameters(), torch.empty(0)).device != left.device:
             teacher.to(left.device)
-        with torch.no_grad():
-            return teacher(left, right)
+        with torch.inference_mode():
+            out = teacher(left, right)
+        return {k: v.clone() if isinstance(v, Tensor) else v for k, v in out.items()}
 
     # ------------------------------------------------------------------ training
     def compute_losses(

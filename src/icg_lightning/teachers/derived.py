@@ -36,7 +36,10 @@ def derived(
     stamp = _stamp(sources)
     cached = _CACHE.get(owner)
     if cached is None or cached[0] != stamp:
-        with torch.no_grad():
+        # Ordinary tensors even when the first call comes under ``torch.inference_mode`` (as
+        # ``StereoLitModule.run_teacher`` calls the teacher): kept weights may later meet a
+        # call outside it.
+        with torch.inference_mode(False), torch.no_grad():
             cached = (stamp, build(*layers))
         _CACHE[owner] = cached
     return cached[1]
