@@ -913,7 +913,7 @@ def test_the_module_runs_the_teacher_in_inference_mode_and_hands_out_ordinary_te
     out = module.run_teacher(batch["left"], batch["right"])
     assert set(out) == FIELDS
     assert not any(value.is_inference() for value in out.values())
-    kept = [t for owner, (_, tensors) in derived._CACHE.items() for t in tensors]
+    kept = [t for _, tensors in derived._CACHE.values() for t in tensors]
     assert kept and not any(t.is_inference() for t in kept)
     with torch.no_grad():
         plain = teacher(batch["left"], batch["right"])
