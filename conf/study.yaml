@@ -65,6 +65,17 @@ arms:
   balanced_intra:
     overrides: [icg=balanced, icg.lambda_cross_soft=0, icg.lambda_cross_hard=0]
     seeds: [0, 1]
+  # The two cheaper teachers of the bench (README, "Where the ICG step stands against its
+  # targets"): the paper's recipe with LightGlue under bfloat16 autocast, or with the teacher
+  # run at 0.75x. Read against `full` seed by seed (same weights, same batches, the same losses
+  # and weights; only the teacher's output differs): does a cheaper teacher change what the
+  # study found? (`python -m icg_lightning.study run=false baseline=full`.)
+  full_resize075:
+    overrides: [icg=full, teacher.resize=0.75]
+    seeds: [0, 1]
+  full_matcher_bf16:
+    overrides: [icg=full, teacher.matcher_precision=bf16-mixed]
+    seeds: [0, 1]
 
 hydra:
   run:

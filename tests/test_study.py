@@ -223,10 +223,11 @@ def test_plan_is_seed_major_and_skips_finished(tmp_path):
         cfg.runs_dir = str(tmp_path / "runs")
         cfg.paths = {"data_dir": "data", "log_dir": "logs", "work_dir": "."}
     runs = plan(cfg)
-    assert [(r.arm, r.seed) for r in runs[:5]] == [
-        ("none", 0), ("full", 0), ("balanced", 0), ("balanced_intra", 0), ("none", 1)
+    assert [(r.arm, r.seed) for r in runs[:7]] == [
+        ("none", 0), ("full", 0), ("balanced", 0), ("balanced_intra", 0),
+        ("full_resize075", 0), ("full_matcher_bf16", 0), ("none", 1),
     ]  # fmt: skip
-    assert len(runs) == 4 + 4 + 4 + 2
+    assert len(runs) == 4 + 4 + 4 + 2 + 2 + 2
     full0 = runs[1]
     assert full0.overrides[-2:] == ("icg=full", "seed=0")
     assert "trainer.max_steps=1200" in full0.overrides  # ${steps} resolved
@@ -303,7 +304,27 @@ PINNED_LOSSES = {
         "total": 63.7415,
     },
     "balanced_intra": {"disp": 46.4054, "intra": 0.0181312, "total": 58.372},
+    # The cheaper teachers: at 0.75x the teacher finds other keypoints (every ICG term moves);
+    # with LightGlue in bfloat16 only the teacher's assignment, so only the soft term, moves.
+    "full_resize075": {
+        "disp": 46.4054,
+        "intra": 0.0189528,
+        "cross_soft": 4.74869,
+        "cross_hard": 5.28636,
+        "total": 53.3182,
+    },
+    "full_matcher_bf16": {
+        "disp": 46.4054,
+        "intra": 0.0181312,
+        "cross_soft": 5.00748,
+        "cross_hard": 5.72658,
+        "total": 53.5855,
+    },
 }
+# bfloat16 products may round differently on another CPU (AMX, AVX512-BF16 or emulated): the
+# soft term that the bf16 teacher feeds is pinned to 5e-4, still half its distance (1e-3) from the
+# float32 teacher's value.
+PINNED_RTOL = {("full_matcher_bf16", "cross_soft"): 5e-4}
 
 
 def study_arm_losses(arm: str, tmp_path, data_dir, batch) -> dict[str, float]:
@@ -328,7 +349,8 @@ def test_pinned_losses_of_every_study_arm(arm, tmp_path, data_dir, motorcycle_ba
     got = study_arm_losses(arm, tmp_path, data_dir, motorcycle_batch)
     assert got.keys() == PINNED_LOSSES[arm].keys()
     for name, value in PINNED_LOSSES[arm].items():
-        assert got[name] == pytest.approx(value, rel=2e-4, abs=1e-6), (arm, name, got)
+        rel = PINNED_RTOL.get((arm, name), 2e-4)
+        assert got[name] == pytest.approx(value, rel=rel, abs=1e-6), (arm, name, got)
 
 
 # The data stream of the study's seed 0 (first batch: sample ids and crop offsets), recorded by
