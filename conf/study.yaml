@@ -3,6 +3,7 @@
 #   python -m icg_lightning.study                       # every (arm, seed) whose JSON is missing
 #   python -m icg_lightning.study only=[none,full] seeds=[0]   # a subset
 #   python -m icg_lightning.study run=false             # only rebuild the aggregate table
+#   python -m icg_lightning.study run=false baseline=full   # against full: summary_vs_full.md / .csv
 #   python -m icg_lightning.study jobs=2 threads=1      # two runs at once, one thread each
 #
 # Each (arm, seed) is one `python -m icg_lightning.train` run: `common` + the arm's overrides +

@@ -192,6 +192,13 @@ def test_aggregate_fixture_table(tmp_path):
         "benchmark,arm,metric,n,mean,std,diff_n,diff_mean,ci_low,ci_high,wins"
     )
     assert len(lines) == 1 + len(rows)
+    # Against another baseline: its own files, and the table against `none` stays as it was.
+    before = md.read_text()
+    md_full, csv_full = write_summary(tmp_path, baseline="full")
+    assert (md_full.name, csv_full.name) == ("summary_vs_full.md", "summary_vs_full.csv")
+    assert md.read_text() == before
+    assert "| full | 3 | 3.97 ± 0.15 | 29.50 ± 1.32 | 2.97 ± 0.15 | – | – |" in md_full.read_text()
+    assert "ΔEPE vs full" in md_full.read_text()
 
 
 def test_training_summary_means_over_seeds():

@@ -2,6 +2,7 @@
 
     python -m icg_lightning.study                 # run every (arm, seed) still missing, aggregate
     python -m icg_lightning.study run=false       # aggregate only
+    python -m icg_lightning.study run=false baseline=full   # against `full`: summary_vs_full.md
 
 The arms, seeds and shared overrides are ``conf/study.yaml``. Each (arm, seed) is one training
 run, launched as its own ``python -m icg_lightning.train`` process (a killed run takes nothing
@@ -59,6 +60,7 @@ __all__ = [
     "pending",
     "plan",
     "summarise_training",
+    "summary_stem",
     "training_summary",
     "write_summary",
 ]
@@ -371,15 +373,29 @@ def training_summary(records: Iterable[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def summary_stem(baseline: str) -> str:
+    """The file name (without suffix) of the aggregate against ``baseline``.
+
+    ``summary`` against the study's baseline ``none`` (the files README links to); another
+    baseline gets its own files, ``summary_vs_<baseline>``, so that reading the arms against
+    ``full`` (``run=false baseline=full``) does not overwrite the table against the baseline.
+    """
+    return "summary" if baseline == "none" else f"summary_vs_{baseline}"
+
+
 def write_summary(results_dir: str | Path, baseline: str = "none") -> tuple[Path, Path] | None:
-    """Aggregate every ``*_seed*.json`` of ``results_dir`` into ``summary.md`` / ``summary.csv``."""
+    """Aggregate every ``*_seed*.json`` of ``results_dir`` into ``<stem>.md`` / ``<stem>.csv``.
+
+    ``stem`` is :func:`summary_stem` of ``baseline``.
+    """
     results_dir = Path(results_dir)
     records = [json.loads(p.read_text()) for p in sorted(results_dir.glob("*_seed*.json"))]
     if not records:
         log.warning("study: no results in %s yet", results_dir)
         return None
     rows = aggregate(records, baseline)
-    md, table = results_dir / "summary.md", results_dir / "summary.csv"
+    stem = summary_stem(baseline)
+    md, table = results_dir / f"{stem}.md", results_dir / f"{stem}.csv"
     md.write_text(markdown_summary(rows, baseline) + "\n" + training_summary(records))
     fields = [
         "benchmark",
