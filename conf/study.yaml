@@ -68,9 +68,9 @@ arms:
     seeds: [0, 1]
   # The two cheaper teachers of the bench (README, "Where the ICG step stands against its
   # targets"): the paper's recipe with LightGlue under bfloat16 autocast, or with the teacher
-  # run at 0.75x. Read against `full` seed by seed (same weights, same batches, the same losses
-  # and weights; only the teacher's output differs): does a cheaper teacher change what the
-  # study found? (`python -m icg_lightning.study run=false baseline=full`.)
+  # run at 0.75x. Read against `full` seed by seed (the same initial network, batches, losses
+  # and loss weights; only the teacher's output differs): does a cheaper teacher change what
+  # the study found? (`python -m icg_lightning.study run=false baseline=full`.)
   full_resize075:
     overrides: [icg=full, teacher.resize=0.75]
     seeds: [0, 1]
