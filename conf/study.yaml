@@ -70,13 +70,15 @@ arms:
   # targets"): the paper's recipe with LightGlue under bfloat16 autocast, or with the teacher
   # run at 0.75x. Read against `full` seed by seed (the same initial network, batches, losses
   # and loss weights; only the teacher's output differs): does a cheaper teacher change what
-  # the study found? (`python -m icg_lightning.study run=false baseline=full`.)
+  # the study found? (`python -m icg_lightning.study run=false baseline=full`.) Four seeds, as
+  # for `full`: on seed 0 the bf16 teacher, nearly the float32 one, ended 0.18 px (synthetic)
+  # and 3.3 px (Motorcycle) from `full`, so one or two seeds cannot tell teachers apart.
   full_resize075:
     overrides: [icg=full, teacher.resize=0.75]
-    seeds: [0, 1]
+    seeds: [0, 1, 2, 3]
   full_matcher_bf16:
     overrides: [icg=full, teacher.matcher_precision=bf16-mixed]
-    seeds: [0, 1]
+    seeds: [0, 1, 2, 3]
 
 hydra:
   run:

@@ -234,7 +234,7 @@ def test_plan_is_seed_major_and_skips_finished(tmp_path):
         ("none", 0), ("full", 0), ("balanced", 0), ("balanced_intra", 0),
         ("full_resize075", 0), ("full_matcher_bf16", 0), ("none", 1),
     ]  # fmt: skip
-    assert len(runs) == 4 + 4 + 4 + 2 + 2 + 2
+    assert len(runs) == 4 + 4 + 4 + 2 + 4 + 4
     full0 = runs[1]
     assert full0.overrides[-2:] == ("icg=full", "seed=0")
     assert "trainer.max_steps=1200" in full0.overrides  # ${steps} resolved
