@@ -13,10 +13,12 @@ from omegaconf import OmegaConf, open_dict
 from helpers import CONF_DIR, TINY_SYNTHETIC, compose_config, make_motorcycle_batch
 from icg_lightning.study import (
     aggregate,
+    keep_earlier_sitting,
     markdown_summary,
     paired_difference,
     pending,
     plan,
+    sitting_logs,
     summarise_training,
     train_command,
     training_summary,
@@ -275,7 +277,44 @@ def test_summarise_training_reads_the_csv_log(tmp_path):
     assert s["train/loss_disp/last"] == pytest.approx(7.625)
     assert s["train/grad_ratio_intra/mean"] == pytest.approx(0.5)
     assert s["train/epe/last"] == pytest.approx(2.625)
+    assert (s["steps/first"], s["steps/last"]) == (0, 275)
     assert summarise_training(tmp_path / "missing.csv") == {}
+
+
+def _write_log(path, steps, value, ratio):
+    lines = ["epoch,step,train/loss_disp_step,train/grad_ratio_intra"]
+    lines += [f"0,{step},{value(step)},{ratio if step % 50 == 0 else ''}" for step in steps]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_a_resumed_run_keeps_the_log_of_its_earlier_sitting(tmp_path):
+    # Sitting 0 logged steps 0-275 and was killed; its last checkpoint was at step 200, so
+    # sitting 1 logs 200-575 again from there. Lightning would overwrite metrics.csv.
+    run_dir = tmp_path / "run"
+    assert keep_earlier_sitting(run_dir) is None
+    _write_log(run_dir / "csv" / "metrics.csv", range(0, 300, 25), lambda s: 10.0, ratio=1.0)
+    kept = keep_earlier_sitting(run_dir)
+    assert kept == run_dir / "csv" / "metrics.sitting0.csv" and kept.is_file()
+    assert not (run_dir / "csv" / "metrics.csv").exists()
+    second = run_dir / "csv" / "metrics.csv"
+    _write_log(second, range(200, 600, 25), lambda s: 20.0 if s < 300 else 4.0, ratio=3.0)
+    assert sitting_logs(run_dir) == [kept, run_dir / "csv" / "metrics.csv"]
+    s = summarise_training(sitting_logs(run_dir), last=100)
+    assert s["steps/first"] == 0 and s["steps/last"] == 575
+    assert s["train/loss_disp/first"] == 10.0  # steps 0-75 come from the earlier sitting
+    assert s["train/loss_disp/last"] == 4.0
+    # ratios: steps 0, 50, 100, 150 of sitting 0 (1.0; its 200 and 250 are replaced) and
+    # 200, 250, ..., 550 of sitting 1 (3.0)
+    assert s["train/grad_ratio_intra/mean"] == pytest.approx((4 * 1.0 + 8 * 3.0) / 12)
+    # The replayed steps 200-275 are taken from the later sitting only: 200, 225, 250, 275 -> 20.
+    only_second = summarise_training(run_dir / "csv" / "metrics.csv", last=100)
+    assert only_second["train/loss_disp/first"] == 20.0 and only_second["steps/first"] == 200
+    both = summarise_training(sitting_logs(run_dir), last=300)
+    # first 300 steps: 0-175 from sitting 0 (8 rows of 10), 200-275 from sitting 1 (4 of 20)
+    assert both["train/loss_disp/first"] == pytest.approx((8 * 10 + 4 * 20) / 12)
+    # A second interruption is kept as sitting 1.
+    assert keep_earlier_sitting(run_dir) == run_dir / "csv" / "metrics.sitting1.csv"
 
 
 def test_study_config_arms_are_config_options():

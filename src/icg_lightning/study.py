@@ -55,10 +55,12 @@ __all__ = [
     "PlannedRun",
     "aggregate",
     "git_revision",
+    "keep_earlier_sitting",
     "markdown_summary",
     "paired_difference",
     "pending",
     "plan",
+    "sitting_logs",
     "summarise_training",
     "summary_stem",
     "training_summary",
@@ -121,20 +123,40 @@ def pending(cfg: DictConfig) -> list[PlannedRun]:
     return [r for r in plan(cfg) if not r.result_path.is_file()]
 
 
-def summarise_training(metrics_csv: str | Path, last: int = 100) -> dict[str, float]:
+def summarise_training(
+    metrics_csv: str | Path | Sequence[str | Path], last: int = 100
+) -> dict[str, float]:
     """Training curves of a run's CSV log, reduced to numbers.
 
-    Returns, for every ``train/loss_*`` and ``train/epe`` column, its mean over the first and
-    over the last ``last`` logged steps (``<name>/first``, ``<name>/last``), and for every
-    ``train/grad_ratio_*`` column its mean over the run (``<name>/mean``).
+    Args:
+        metrics_csv: the run's ``metrics.csv``, or the logs of its sittings in the order they
+            ran (:func:`sitting_logs`). A resumed sitting starts again from its checkpoint, so
+            it re-logs the steps an interrupted sitting logged after that checkpoint: of each
+            sitting only the steps below the next sitting's first step are kept.
+        last: how many steps the ``first`` and ``last`` means span.
+
+    Returns:
+        For every ``train/loss_*`` and ``train/epe`` column, its mean over the first and over
+        the last ``last`` logged steps (``<name>/first``, ``<name>/last``); for every
+        ``train/grad_ratio_*`` column its mean over the run (``<name>/mean``); and the first
+        and last logged step (``steps/first``, ``steps/last``), which tell whether the log
+        covers the whole run.
     """
-    path = Path(metrics_csv)
-    if not path.is_file():
+    paths = [metrics_csv] if isinstance(metrics_csv, (str, Path)) else list(metrics_csv)
+    sittings = []
+    for path in map(Path, paths):
+        if path.is_file():
+            with path.open() as f:
+                sittings.append(list(csv.DictReader(f)))
+    rows: list[dict[str, str]] = []
+    for i, sitting in enumerate(sittings):
+        later = [int(r["step"]) for s in sittings[i + 1 :] for r in s]
+        stop = min(later) if later else math.inf
+        rows += [r for r in sitting if int(r["step"]) < stop]
+    if not rows:
         return {}
-    with path.open() as f:
-        rows = list(csv.DictReader(f))
     out: dict[str, float] = {}
-    columns = rows[0].keys() if rows else []
+    columns = dict.fromkeys(k for s in sittings for r in s[:1] for k in r)
     for column in columns:
         if not column.startswith("train/") or column.endswith("_epoch"):
             continue
@@ -151,7 +173,35 @@ def summarise_training(metrics_csv: str | Path, last: int = 100) -> dict[str, fl
         elif "loss" in name or name == "train/epe":
             out[f"{name}/first"] = float(values[steps < steps.min() + last].mean())
             out[f"{name}/last"] = float(values[steps > steps.max() - last].mean())
+    all_steps = [int(r["step"]) for r in rows]
+    out["steps/first"], out["steps/last"] = float(min(all_steps)), float(max(all_steps))
     return out
+
+
+def keep_earlier_sitting(run_dir: str | Path) -> Path | None:
+    """Move an interrupted sitting's ``csv/metrics.csv`` aside before the next sitting starts.
+
+    Lightning's CSV logger overwrites ``metrics.csv`` when a resumed sitting logs into the same
+    folder, and the training figures of the run (first losses, gradient-ratio means) would then
+    cover the last sitting only. The earlier log becomes ``metrics.sitting<k>.csv``, ``k``
+    counting from 0 in the order the sittings ran; ``None`` when there is nothing to keep.
+    """
+    current = Path(run_dir) / "csv" / "metrics.csv"
+    if not current.is_file():
+        return None
+    kept = current.with_name(f"metrics.sitting{len(sitting_logs(run_dir)) - 1}.csv")
+    current.rename(kept)
+    return kept
+
+
+def sitting_logs(run_dir: str | Path) -> list[Path]:
+    """The CSV logs of a run's sittings, earliest first: the kept ones, then ``metrics.csv``."""
+    folder = Path(run_dir) / "csv"
+    kept = sorted(
+        folder.glob("metrics.sitting*.csv"),
+        key=lambda p: int(p.stem.removeprefix("metrics.sitting")),
+    )
+    return [*kept, folder / "metrics.csv"]
 
 
 def _read_json(path: Path) -> Any:
@@ -180,9 +230,11 @@ def run_one(run: PlannedRun, cfg: DictConfig) -> Path | None:
     command, resumed = train_command(run, cfg)
     env = dict(os.environ, OMP_NUM_THREADS=str(cfg.threads), PYTHONUNBUFFERED="1")
     log.info("study: %s seed %d -> %s%s", run.arm, run.seed, run.run_dir, " (resumed)" * resumed)
+    if resumed:
+        keep_earlier_sitting(run.run_dir)
     revision = git_revision(cfg.paths.work_dir)
     start = time.time()
-    with (run.run_dir / "study_train.log").open("w") as out:
+    with (run.run_dir / "study_train.log").open("a" if resumed else "w") as out:
         code = subprocess.run(
             command, cwd=cfg.paths.work_dir, stdout=out, stderr=subprocess.STDOUT, env=env
         ).returncode
@@ -202,7 +254,7 @@ def run_one(run: PlannedRun, cfg: DictConfig) -> Path | None:
         "threads": int(cfg.threads),
         "results": json.loads(results_path.read_text()),
         "stream": _read_json(run.run_dir / "data_stream.json"),
-        "training": summarise_training(run.run_dir / "csv" / "metrics.csv"),
+        "training": summarise_training(sitting_logs(run.run_dir)),
     }
     run.result_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = run.result_path.with_suffix(".tmp")
