@@ -15,6 +15,7 @@ import torch
 
 from helpers import TINY_SYNTHETIC
 from icg_lightning.callbacks import LastCheckpoint, find_last_checkpoint
+from icg_lightning.study import keep_earlier_sitting, sitting_logs, summarise_training
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -32,6 +33,8 @@ def _command(run_dir: Path, data_dir: Path, *extra: str, every: int = 4) -> list
         "trainer.limit_val_batches=0",
         "test=false",
         "logger=csv",
+        "trainer.log_every_n_steps=1",
+        "+logger.csv.flush_logs_every_n_steps=1",  # a killed sitting keeps what it logged
         f"callbacks.last_checkpoint.every_n_train_steps={every}",
         "module.stream_record_batches=100",
         "module.image_log_every_n_steps=0",
@@ -85,6 +88,7 @@ def test_sigkill_then_resume_matches_the_uninterrupted_run(tmp_path, data_dir, e
     else:
         assert saved_step in (3, 6, 9)  # the last batch of an epoch
 
+    keep_earlier_sitting(killed)  # what the study's runner does before it resumes a run
     _run(_command(killed, data_dir, "ckpt_path=last", every=every))
 
     a, b = _final_state(whole), _final_state(killed)
@@ -99,6 +103,17 @@ def test_sigkill_then_resume_matches_the_uninterrupted_run(tmp_path, data_dir, e
         assert r["id"] == stream_a[r["step"]]["id"] and r["crop"] == stream_a[r["step"]]["crop"]
     for name, value in a["weights"].items():
         assert torch.allclose(value.float(), b["weights"][name].float(), atol=1e-5), name
+
+    # The training log: Lightning's CSV logger rewrote metrics.csv from the resumed step on;
+    # with the earlier sitting kept aside, the run's summary is the uninterrupted run's.
+    assert summarise_training(killed / "csv" / "metrics.csv")["steps/first"] == saved_step
+    summary_a = summarise_training(whole / "csv" / "metrics.csv", last=4)
+    summary_b = summarise_training(sitting_logs(killed), last=4)
+    assert summary_a["steps/first"] == summary_b["steps/first"] == 0
+    assert summary_a["steps/last"] == summary_b["steps/last"] == 11
+    assert summary_b.keys() == summary_a.keys()
+    for key, value in summary_a.items():
+        assert summary_b[key] == pytest.approx(value, rel=1e-4, abs=1e-6), key
 
 
 def test_find_last_checkpoint_newest_and_message(tmp_path):
