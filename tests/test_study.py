@@ -292,14 +292,14 @@ def test_a_resumed_run_keeps_the_log_of_its_earlier_sitting(tmp_path):
     # Sitting 0 logged steps 0-275 and was killed; its last checkpoint was at step 200, so
     # sitting 1 logs 200-575 again from there. Lightning would overwrite metrics.csv.
     run_dir = tmp_path / "run"
+    current = run_dir / "csv" / "metrics.csv"
     assert keep_earlier_sitting(run_dir) is None
-    _write_log(run_dir / "csv" / "metrics.csv", range(0, 300, 25), lambda s: 10.0, ratio=1.0)
+    _write_log(current, range(0, 300, 25), lambda s: 10.0, ratio=1.0)
     kept = keep_earlier_sitting(run_dir)
     assert kept == run_dir / "csv" / "metrics.sitting0.csv" and kept.is_file()
-    assert not (run_dir / "csv" / "metrics.csv").exists()
-    second = run_dir / "csv" / "metrics.csv"
-    _write_log(second, range(200, 600, 25), lambda s: 20.0 if s < 300 else 4.0, ratio=3.0)
-    assert sitting_logs(run_dir) == [kept, run_dir / "csv" / "metrics.csv"]
+    assert not current.exists()
+    _write_log(current, range(200, 600, 25), lambda s: 20.0 if s < 300 else 4.0, ratio=3.0)
+    assert sitting_logs(run_dir) == [kept, current]
     s = summarise_training(sitting_logs(run_dir), last=100)
     assert s["steps/first"] == 0 and s["steps/last"] == 575
     assert s["train/loss_disp/first"] == 10.0  # steps 0-75 come from the earlier sitting
@@ -308,7 +308,7 @@ def test_a_resumed_run_keeps_the_log_of_its_earlier_sitting(tmp_path):
     # 200, 250, ..., 550 of sitting 1 (3.0)
     assert s["train/grad_ratio_intra/mean"] == pytest.approx((4 * 1.0 + 8 * 3.0) / 12)
     # The replayed steps 200-275 are taken from the later sitting only: 200, 225, 250, 275 -> 20.
-    only_second = summarise_training(run_dir / "csv" / "metrics.csv", last=100)
+    only_second = summarise_training(current, last=100)
     assert only_second["train/loss_disp/first"] == 20.0 and only_second["steps/first"] == 200
     both = summarise_training(sitting_logs(run_dir), last=300)
     # first 300 steps: 0-175 from sitting 0 (8 rows of 10), 200-275 from sitting 1 (4 of 20)
