@@ -51,6 +51,11 @@ def channels_last_(module: nn.Module) -> nn.Module:
     later ops accept either layout. 3-D convolutions (5-D
     weights, the cost-volume aggregation) are left as they are: only the 2-D parts change.
     Values are the same up to the reduction order of the convolution kernels.
+
+    Checked on the CPU only (oneDNN's NHWC kernels, ``tests/test_fast_paths.py``): cuDNN's
+    channels_last kernels have never run in this project, for lack of a GPU, and neither their
+    values nor their speed are known; ``python -m icg_lightning.fast_check device=cuda``
+    measures both where a GPU is.
     """
     for layer in module.modules():
         if isinstance(layer, (nn.Conv2d, nn.ConvTranspose2d)):
@@ -71,6 +76,11 @@ def compile_network(net: nn.Module, **options: Any) -> nn.Module:
     Args:
         net: a network of the model contract (``docs/contracts.md``).
         **options: passed to ``torch.compile`` (``mode``, ``backend``, ...).
+
+    Checked on the CPU only (``aot_eager`` and inductor's generated C++,
+    ``tests/test_fast_paths.py``): inductor's Triton code for a GPU has never run in this
+    project, for lack of a GPU; ``python -m icg_lightning.fast_check device=cuda`` compares it
+    with the eager network and times its first and second call.
     """
     if getattr(net, "compiled_methods", False):
         return net

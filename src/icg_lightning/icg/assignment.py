@@ -116,6 +116,11 @@ def in_float32(fn: Callable[..., Tensor]) -> Callable[..., Tensor]:
     For the computations that must not run in bfloat16 under ``bf16-mixed``: the assignment and
     the ICG losses. Other arguments (bool masks, float32 / float64 tensors, numbers) are passed
     as they are, so without autocast the call is exactly ``fn(*args, **kwargs)``.
+
+    Checked under the CPU's autocast (``tests/test_fast_paths.py``: the terms' dtype is float32
+    and their values within a few per cent of float32's). CUDA's autocast casts other ops than
+    the CPU's and has not run in this project, for lack of a GPU;
+    ``python -m icg_lightning.fast_check device=cuda`` checks the dtypes and differences there.
     """
 
     @functools.wraps(fn)
