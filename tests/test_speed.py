@@ -22,6 +22,7 @@ from icg_lightning.speed import (
     PeakMemory,
     heads_cost,
     markdown_block,
+    outside_parts,
     paired_ratio,
     run_speed,
     teacher_summary,
@@ -118,7 +119,7 @@ def test_json_record_has_every_field(speed_run):
         assert paired["q1"] == pytest.approx(lo + (hi - lo) / 4, rel=1e-9)
         assert paired["q3"] == pytest.approx(lo + 3 * (hi - lo) / 4, rel=1e-9)
     assert train["cache_transform_s"] > 0
-    # the breakdown: each arm's parts add up to its median step (with "other")
+    # the breakdown: the parts of each arm, with "other" (outside_parts, tested below)
     assert set(train["none"]["parts"]) == {
         "network forward",
         "disparity loss",
@@ -132,8 +133,7 @@ def test_json_record_has_every_field(speed_run):
     for arm in ("none", "icg", "icg_cached"):
         parts = train[arm]["parts"]
         assert all(v >= 0 for v in parts.values())
-        if parts["other"] > 0:  # else the medians of the parts overshoot the median step
-            assert sum(parts.values()) == pytest.approx(train[arm]["median_s"], rel=1e-6)
+        assert parts["other"] < train[arm]["median_s"]
     assert train["teacher_s"] == train["icg"]["parts"]["teacher"]
     for arm in ("icg", "icg_cached"):
         cost, parts = train["heads_cost"][arm], train[arm]["parts"]
@@ -287,6 +287,21 @@ def test_heads_cost_by_hand():
     assert cost["total_s"] == pytest.approx(0.152) and cost["share"] == pytest.approx(0.152)
     del arm["parts"]["intra decoder"]  # icg.lambda_intra=0: no intra part
     assert heads_cost(arm, none)["forward_s"] == pytest.approx(0.05)
+
+
+def test_outside_parts_is_taken_call_by_call():
+    # the nested parts lie inside "ICG heads: all" and are not counted twice
+    calls = [
+        {"network forward": 0.4, "ICG heads: all": 0.1, "cross decoder": 0.06, "backward": 0.5},
+        {"network forward": 0.9, "ICG heads: all": 0.1, "intra decoder": 0.02, "backward": 0.5},
+        {"network forward": 0.4, "ICG heads: all": 0.3, "GT matches": 0.01, "backward": 0.5},
+    ]
+    steps = [1.01, 1.53, 1.22]  # outside the parts: 0.01, 0.03, 0.02 s
+    assert outside_parts(steps, calls) == pytest.approx(0.02)
+    # the old reading, median step minus the parts' medians, would give 1.22 - 1.0 = 0.22 s
+    assert outside_parts([1.0], [{"backward": 1.1}]) == 0.0  # clock granularity: never < 0
+    with pytest.raises(ValueError, match="2 step times for 3 calls"):
+        outside_parts(steps[:2], calls)
 
 
 def test_paired_ratio_is_taken_round_by_round():

@@ -333,7 +333,7 @@ def _time_arms(
     Round ``i`` runs one step of every arm, so a change of the machine's speed during the
     measurement (other processes, clock) falls on all arms alike and the ratios hold. Each
     result has the timing, ``parts`` (median seconds of each part of the step, with
-    ``other`` = the rest) and the peak memory of one more step of that arm alone.
+    ``other`` = the time outside them, :func:`outside_parts`) and the peak memory of one more step of that arm alone.
     """
     optimizers: dict[int, torch.optim.Optimizer] = {}
     for module, _ in arms.values():
@@ -370,10 +370,9 @@ def _time_arms(
         timing = timing_stats(times[name], first[name])
         medians = parts.medians(name, timing["repeats"])
         if "ICG heads: all" in medians:  # the rest of the heads: targets, losses, statistics
-            inner = ("intra decoder", "cross decoder", "GT matches")
-            rest = medians.pop("ICG heads: all") - sum(medians.get(k, 0.0) for k in inner)
+            rest = medians.pop("ICG heads: all") - sum(medians.get(k, 0.0) for k in NESTED_PARTS)
             medians["ICG targets, losses, statistics"] = max(rest, 0.0)
-        medians["other"] = max(timing["median_s"] - sum(medians.values()), 0.0)
+        medians["other"] = outside_parts(times[name], parts.calls[name][-timing["repeats"] :])
         with PeakMemory(device) as memory:
             _train_step(module, optimizers[id(module)], batch, ctx)
         results[name] = {
@@ -383,6 +382,30 @@ def _time_arms(
             "parts": medians,
         }
     return results
+
+
+# The parts timed inside the heads' forward ("ICG heads: all", ``_wrap_parts``).
+NESTED_PARTS = ("intra decoder", "cross decoder", "GT matches")
+
+
+def outside_parts(steps_s: list[float], calls: list[dict[str, float]]) -> float:
+    """The median over calls of a step's time outside its timed parts (the ``other`` part).
+
+    ``steps_s[i]`` is call ``i``'s whole step and ``calls[i]`` its parts as :class:`PartTimes`
+    records them; the parts of :data:`NESTED_PARTS` lie inside ``"ICG heads: all"`` and are not
+    counted twice. Taken call by call: the median step minus the sum of the parts' medians,
+    which this replaced (2026-12-21), is not the time outside the parts, because a median of
+    sums is not the sum of medians. In the bench of 2026-12-21 08:51 (AMD EPYC, 40 rounds) it
+    gave 0.077 s for the ICG step, while call by call the time outside the parts was 1.2-3.0 ms
+    in every arm (12 rounds of the same code just after).
+    """
+    if len(steps_s) != len(calls):
+        raise ValueError(f"{len(steps_s)} step times for {len(calls)} calls")
+    outside = [
+        step - sum(v for k, v in call.items() if k not in NESTED_PARTS)
+        for step, call in zip(steps_s, calls)
+    ]
+    return max(statistics.median(outside), 0.0)
 
 
 # The parts of an ICG arm that the heads add (``_wrap_parts``), timed inside their forward.
@@ -746,7 +769,8 @@ def markdown_block(record: dict[str, Any]) -> str:
             labels = list(dict.fromkeys(k for a in arms for k in t[a]["parts"]))
             lines += [
                 "",
-                f"Step breakdown, `{name}` {t['batch']} (median s per part):",
+                f"Step breakdown, `{name}` {t['batch']} (median s per part; `other`: the time "
+                "outside the timed parts, call by call):",
                 "",
                 "| part | " + " | ".join(_ARM_NAMES[a] for a in arms) + " |",
                 "|---|" + "---|" * len(arms),
