@@ -333,7 +333,8 @@ def _time_arms(
     Round ``i`` runs one step of every arm, so a change of the machine's speed during the
     measurement (other processes, clock) falls on all arms alike and the ratios hold. Each
     result has the timing, ``parts`` (median seconds of each part of the step, with
-    ``other`` = the time outside them, :func:`outside_parts`) and the peak memory of one more step of that arm alone.
+    ``other`` = the time outside them, :func:`outside_parts`) and the peak memory of one more
+    step of that arm alone.
     """
     optimizers: dict[int, torch.optim.Optimizer] = {}
     for module, _ in arms.values():
@@ -393,11 +394,11 @@ def outside_parts(steps_s: list[float], calls: list[dict[str, float]]) -> float:
 
     ``steps_s[i]`` is call ``i``'s whole step and ``calls[i]`` its parts as :class:`PartTimes`
     records them; the parts of :data:`NESTED_PARTS` lie inside ``"ICG heads: all"`` and are not
-    counted twice. Taken call by call: the median step minus the sum of the parts' medians,
-    which this replaced (2026-12-21), is not the time outside the parts, because a median of
-    sums is not the sum of medians. In the bench of 2026-12-21 08:51 (AMD EPYC, 40 rounds) it
-    gave 0.077 s for the ICG step, while call by call the time outside the parts was 1.2-3.0 ms
-    in every arm (12 rounds of the same code just after).
+    counted twice. Call by call, because the median step minus the sum of the parts' medians
+    (what the bench took before 2026-12-21) is not the time outside the parts: a median of sums
+    is not the sum of medians. In the bench of 2026-12-21 08:51 (AMD EPYC, 40 rounds) that
+    difference was 0.077 s for the ICG step, while call by call the time outside the parts was
+    1.2-3.0 ms in every arm (12 rounds of the same code just after).
     """
     if len(steps_s) != len(calls):
         raise ValueError(f"{len(steps_s)} step times for {len(calls)} calls")
