@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
@@ -50,6 +51,16 @@ def _run(command: list[str]) -> None:
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
 
 
+def _logged_steps(metrics_csv: Path) -> set[int]:
+    """The steps with a ``train/epe`` row in a running sitting's CSV log (a line being written
+    when it is read is skipped, or the read is tried again at the next poll)."""
+    try:
+        with metrics_csv.open() as f:
+            return {int(r["step"]) for r in csv.DictReader(f) if r.get("train/epe")}
+    except (OSError, ValueError, KeyError, TypeError):
+        return set()
+
+
 def _final_state(run_dir: Path) -> dict:
     ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
     return {
@@ -63,7 +74,14 @@ def _final_state(run_dir: Path) -> dict:
 @pytest.mark.parametrize("every", [4, 3], ids=["mid-epoch", "epoch-boundary"])
 def test_sigkill_then_resume_matches_the_uninterrupted_run(tmp_path, data_dir, every):
     """Killed after a checkpoint mid-epoch (every 4 steps, epochs of 3), or after one written at
-    the end of an epoch (every 3: the study's case, 100-step epochs and checkpoints)."""
+    the end of an epoch (every 3: the study's case, 100-step epochs and checkpoints).
+
+    The kill comes once the sitting has logged the step after its first checkpoint, not as soon
+    as ``last.ckpt`` appears: Lightning writes a step's log row after ``on_train_batch_end``,
+    where the checkpoint is saved, so a kill in the milliseconds between loses that one row,
+    which no later sitting replays (a kill timed by the checkpoint's appearance fell there in
+    one ``make test-full`` of 2026-12-21: ``train/epe/first`` was the mean of steps 0-2, 29.5
+    against 25.8). Training resumes exactly either way (``LastCheckpoint``)."""
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     _run(_command(whole, data_dir, every=every))
 
@@ -76,10 +94,12 @@ def test_sigkill_then_resume_matches_the_uninterrupted_run(tmp_path, data_dir, e
         stderr=subprocess.DEVNULL,
     )
     last = killed / "checkpoints" / "last.ckpt"
+    log = killed / "csv" / "metrics.csv"
     deadline = time.time() + 300
-    while not last.is_file() and time.time() < deadline and victim.poll() is None:
+    while every not in _logged_steps(log) and time.time() < deadline and victim.poll() is None:
         time.sleep(0.05)
     assert last.is_file(), "the run never wrote last.ckpt"
+    assert every in _logged_steps(log), "the run never logged the step after its checkpoint"
     victim.send_signal(signal.SIGKILL)
     victim.wait()
     saved_step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]

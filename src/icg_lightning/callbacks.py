@@ -33,6 +33,12 @@ class LastCheckpoint(Callback):
     needs to continue at the same global step: weights, optimizer, scheduler, the loops'
     progress and the training loader's state (``StatefulDataLoader``).
 
+    It is saved in ``on_train_batch_end``, where Lightning's own ``ModelCheckpoint`` saves too,
+    and Lightning hands the step's metrics to the loggers only after that hook: a run killed in
+    the milliseconds between keeps a checkpoint of the step whose log row it never wrote, and the
+    resumed sitting starts after that step, so the log lacks that one row. The training itself
+    resumes exactly; ``tests/test_resume.py`` times its kill outside that window.
+
     Args:
         dirpath: the folder (the run's ``checkpoints/``).
         every_n_train_steps: save when the global step is a multiple of it (0: only at the end).
