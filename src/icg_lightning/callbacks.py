@@ -35,9 +35,11 @@ class LastCheckpoint(Callback):
 
     It is saved in ``on_train_batch_end``, where Lightning's own ``ModelCheckpoint`` saves too,
     and Lightning hands the step's metrics to the loggers only after that hook: a run killed in
-    the milliseconds between keeps a checkpoint of the step whose log row it never wrote, and the
-    resumed sitting starts after that step, so the log lacks that one row. The training itself
-    resumes exactly; ``tests/test_resume.py`` times its kill outside that window.
+    the milliseconds between keeps a checkpoint of a step it never logged, and the resumed
+    sitting starts after that step, so the rows the logger still held are lost (that step's
+    alone when the CSV logger writes every step; with its default of every 100 steps, the last
+    100 steps'). The training itself resumes exactly; ``tests/test_resume.py`` times its kill
+    outside that window.
 
     Args:
         dirpath: the folder (the run's ``checkpoints/``).
