@@ -410,7 +410,7 @@ def outside_parts(steps_s: list[float], calls: list[dict[str, float]]) -> float:
 
 
 # The parts of an ICG arm that the heads add (``_wrap_parts``), timed inside their forward.
-HEAD_PARTS = ("intra decoder", "cross decoder", "GT matches", "ICG targets, losses, statistics")
+HEAD_PARTS = (*NESTED_PARTS, "ICG targets, losses, statistics")
 
 
 def heads_cost(arm: dict[str, Any], baseline: dict[str, Any]) -> dict[str, float]:
