@@ -1,5 +1,5 @@
-"""README's commands are real: every ``python -m icg_lightning.<entry> ...`` line it shows composes
-against that entry's config and sets what it says, every override written inline in its prose
+"""The documented commands are real: every ``python -m icg_lightning.<entry> ...`` line that README,
+docs/*.md or a config's comments show composes against that entry's config and sets what it says, every override written inline in its prose
 names an option that exists, and every ``make`` target it names is in the Makefile.
 
 A renamed config option or group breaks these tests instead of leaving README wrong. Nothing is
@@ -24,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from icg_lightning.utils import CONF_DIR
 
 REPO = CONF_DIR.parent
-DOCS = [REPO / "README.md", REPO / "docs" / "speed.md"]
+DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 ENTRY_CONFIG = {"bench": "speed"}  # icg_lightning.bench runs icg_lightning.speed's main
 ENTRIES = ("train", "eval", "predict", "export", "speed", "fast_check", "study", "teacher_cache")
 OVERRIDE = re.compile(r"[+~]?[a-z_][\w./]*=\S+")
@@ -48,21 +48,34 @@ def _prose(path: Path) -> str:
     return re.sub(r"```.*?```", "", path.read_text(), flags=re.S)
 
 
+def documented_commands() -> list[tuple[str, str]]:
+    """``(where, command)`` for each ``python -m icg_lightning.X ...`` that README, docs/*.md and
+    the configs' comments show: the lines of code blocks (comments cut off), inline spans (line
+    breaks inside a span joined) and the configs' comment lines (``\\`` continuations joined)."""
+    found = []
+
+    def add(where: str, line: str) -> None:
+        line = " ".join(line.split("  #")[0].split())
+        if re.match(r"python -m icg_lightning\.\w", line) and (where, line) not in found:
+            found.append((where, line))
+
+    for path in DOCS:
+        text = path.read_text()
+        for block in re.findall(r"```[a-z]*\n(.*?)```", text, flags=re.S):
+            for line in block.splitlines():
+                add(path.name, line.strip())
+        for span in re.findall(r"`([^`]+)`", _prose(path)):
+            add(path.name, span)
+    for path in sorted(CONF_DIR.rglob("*.yaml")):
+        comments = [line.strip().lstrip("#").strip() for line in path.read_text().splitlines()]
+        joined = "\n".join(c for c in comments).replace("\\\n", " ")
+        for line in joined.splitlines():
+            add(str(path.relative_to(CONF_DIR)), line)
+    return found
+
+
 def readme_commands() -> list[str]:
-    """Each ``python -m icg_lightning.X ...`` of README: the lines of its code blocks (comments
-    cut off) and its inline spans (line breaks inside a span joined)."""
-    text = (REPO / "README.md").read_text()
-    commands = []
-    for block in re.findall(r"```[a-z]*\n(.*?)```", text, flags=re.S):
-        for line in block.splitlines():
-            line = line.split("  #")[0].strip()
-            if line.startswith("python -m icg_lightning."):
-                commands.append(line)
-    for span in re.findall(r"`([^`]+)`", _prose(REPO / "README.md")):
-        span = " ".join(span.split())
-        if span.startswith("python -m icg_lightning."):
-            commands.append(span)
-    return commands
+    return [command for where, command in documented_commands() if where == "README.md"]
 
 
 def inline_overrides() -> list[str]:
@@ -71,7 +84,9 @@ def inline_overrides() -> list[str]:
     for path in DOCS:
         for span in re.findall(r"`([^`]+)`", _prose(path)):
             tokens = span.split()
-            if tokens and all(OVERRIDE.fullmatch(t) for t in tokens):
+            # ``feature_channels=net.feature_channels, feature_stride=...`` is a Python call's
+            # argument list, not a command line.
+            if tokens and all(OVERRIDE.fullmatch(t) and not t.endswith(",") for t in tokens):
                 spans.append(" ".join(tokens))
     return sorted(set(spans))
 
@@ -132,12 +147,19 @@ def _assert_applied(cfg: DictConfig, override: Override) -> None:
     assert value == override.value(), (override.input_line, value)
 
 
-@pytest.mark.parametrize("command", readme_commands())
-def test_readme_command_composes_and_sets_what_it_says(tmp_path, command):
-    tokens = shlex.split(command.replace("<the killed run's folder>", "RUN_DIR"))
+@pytest.mark.parametrize(
+    ("where", "command"), documented_commands(), ids=[f"{w}: {c}" for w, c in documented_commands()]
+)
+def test_documented_command_composes_and_sets_what_it_says(tmp_path, where, command):
+    # ``<run>`` in a path is a placeholder; Hydra's grammar does not take ``<``.
+    text = command.replace("<the killed run's folder>", "RUN_DIR")
+    tokens = shlex.split(re.sub(r"(?<=/)<[^>=]*>(?=/)", "RUN", text))
     entry = tokens[2].removeprefix("icg_lightning.")
-    assert entry in ENTRIES or entry in ENTRY_CONFIG, command
-    for job in _single_runs([t for t in tokens[3:] if t != "-m"]):
+    assert entry in ENTRIES or entry in ENTRY_CONFIG, (where, command)
+    # ``model=gwcnet_g ...`` (more options elided) and ``model=<name>`` (a placeholder for an
+    # option) say nothing to check.
+    args = [t for t in tokens[3:] if "=" in t and not re.search(r"=<[^>]*>$", t)]
+    for job in _single_runs(args):
         cfg = _compose(entry, job, tmp_path)
         for override in OverridesParser.create().parse_overrides(job):
             _assert_applied(cfg, override)
