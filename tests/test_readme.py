@@ -1,6 +1,7 @@
-"""The documented commands are real: every ``python -m icg_lightning.<entry> ...`` line that README,
-docs/*.md or a config's comments show composes against that entry's config and sets what it says, every override written inline in its prose
-names an option that exists, and every ``make`` target it names is in the Makefile.
+"""The documented commands are real: every ``python -m icg_lightning.<entry> ...`` line that
+README, docs/*.md or a config's comments show composes against that entry's config and sets what
+it says, every override written inline in README's and docs/*.md's prose names an option that
+exists, and every ``make`` target README names is in the Makefile.
 
 A renamed config option or group breaks these tests instead of leaving README wrong. Nothing is
 run: composing is enough to find an option that does not exist (Hydra's configs are in struct
@@ -68,7 +69,7 @@ def documented_commands() -> list[tuple[str, str]]:
             add(path.name, span)
     for path in sorted(CONF_DIR.rglob("*.yaml")):
         comments = [line.strip().lstrip("#").strip() for line in path.read_text().splitlines()]
-        joined = "\n".join(c for c in comments).replace("\\\n", " ")
+        joined = "\n".join(comments).replace("\\\n", " ")
         for line in joined.splitlines():
             add(str(path.relative_to(CONF_DIR)), line)
     return found
@@ -79,7 +80,7 @@ def readme_commands() -> list[str]:
 
 
 def inline_overrides() -> list[str]:
-    """Each inline span of README and docs/speed.md made only of ``key=value`` tokens."""
+    """Each inline span of README and docs/*.md made only of ``key=value`` tokens."""
     spans = []
     for path in DOCS:
         for span in re.findall(r"`([^`]+)`", _prose(path)):
@@ -172,8 +173,8 @@ def test_readme_shows_every_entry_point():
 
 @pytest.mark.parametrize("span", inline_overrides())
 def test_inline_override_names_a_real_option(tmp_path, span):
-    """Composes against some entry's config (with some option of the group its key names); a short name of a table must be its group's option;
-    a Python keyword argument (``strict=True``) is left alone."""
+    """Composes against some entry's config, with some option of the group its key names; a
+    table's short name must be its group's option; a Python keyword argument is left alone."""
     tokens = span.split()
     keys = [t.lstrip("+~").split("=", 1)[0] for t in tokens]
     if all(k in PYTHON_KEYWORDS for k in keys):
