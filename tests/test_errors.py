@@ -1,10 +1,12 @@
-"""User errors end an entry point with one line naming the file or option, and exit status 1."""
+"""User errors end an entry point with one line naming the file or option, and exit status 1;
+the entry points show every warning but the libraries' notices to each other."""
 
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -13,7 +15,13 @@ from hydra.errors import InstantiationException
 from helpers import compose_config
 from icg_lightning.checkpoints import CheckpointError, load_checkpoint
 from icg_lightning.data.io import StereoFileError
-from icg_lightning.utils import entry_point, one_line, run_benchmarks, user_error
+from icg_lightning.utils import (
+    entry_point,
+    one_line,
+    quiet_library_notices,
+    run_benchmarks,
+    user_error,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -101,6 +109,44 @@ def test_entry_point_exit_status_and_passthrough(tmp_path, capsys, monkeypatch):
     with pytest.raises(RuntimeError):
         bug()
     assert issubclass(CheckpointError, ValueError)
+
+
+def _library_notices_with(quiet: bool) -> list[str]:
+    """The warnings that building a StatefulDataLoader and Lightning's pytree flattening raise."""
+    from lightning.pytorch.utilities._pytree import _tree_flatten
+    from torchdata.stateful_dataloader import StatefulDataLoader
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        if quiet:
+            quiet_library_notices()
+        StatefulDataLoader([1, 2, 3])
+        _tree_flatten(1.0)
+        # the same text from another module still shows
+        warnings.warn_explicit(
+            "'set_vital' is deprecated", UserWarning, "mine.py", 1, module="mine"
+        )
+    return [f"{w.category.__name__}: {w.message}" for w in caught]
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_entry_points_hide_only_the_libraries_notices_to_each_other(quiet):
+    """Without the filter both notices appear (when a library stops raising one, this fails and
+    its filter can go); with it only the look-alike from another module is left."""
+    shown = _library_notices_with(quiet)
+    mine = "UserWarning: 'set_vital' is deprecated"
+    notices = [
+        "UserWarning: 'set_vital' is deprecated, please do not call",
+        "FutureWarning: `isinstance(treespec, LeafSpec)` is deprecated, use"
+        " `isinstance(treespec, TreeSpec) and treespec.is_leaf()` instead.",
+    ]
+    assert shown == ([mine] if quiet else [*notices, mine])
+
+
+def test_entry_point_restores_the_warning_filters():
+    before = list(warnings.filters)
+    assert entry_point(lambda: warnings.filters[0])()[0] == "ignore"  # installed while it runs
+    assert warnings.filters == before
 
 
 def test_eval_with_nothing_to_evaluate_says_what_to_give(tmp_path):

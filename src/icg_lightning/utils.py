@@ -38,6 +38,7 @@ __all__ = [
     "tune_cpu",
     "task_wrapper",
     "entry_point",
+    "quiet_library_notices",
     "user_error",
     "one_line",
     "instantiate_list",
@@ -177,6 +178,23 @@ def _in_multirun() -> bool:
         return False
 
 
+# Deprecation notices the installed libraries raise against each other on every run, about calls
+# inside them that no user can change: torchdata 0.11's StatefulDataLoader calls
+# ``torch.set_vital``, which torch 2.13 deprecates, and Lightning 2.6 builds torch's deprecated
+# ``LeafSpec``. (category, message regex, regex of the module the warning is attributed to):
+# matched by their text and origin, so every other warning still shows.
+LIBRARY_NOTICES: tuple[tuple[type[Warning], str, str], ...] = (
+    (UserWarning, r"'set_vital' is deprecated", r"torchdata\."),
+    (FutureWarning, r"`isinstance\(treespec, LeafSpec\)` is deprecated", r"lightning\.pytorch\."),
+)
+
+
+def quiet_library_notices() -> None:
+    """Ignore :data:`LIBRARY_NOTICES` from here on (in the current warnings context)."""
+    for category, message, module in LIBRARY_NOTICES:
+        warnings.filterwarnings("ignore", message=message, category=category, module=module)
+
+
 def entry_point(main: Callable[..., Any]) -> Callable[..., Any]:
     """Wrap an entry point's ``main``: a user error ends it with one line and exit status 1.
 
@@ -186,12 +204,17 @@ def entry_point(main: Callable[..., Any]) -> Callable[..., Any]:
     The line goes to stderr as ``error: <message> [<Type> at <file>:<line>]``; nothing else is
     printed (no traceback from the task, none from Hydra). ``HYDRA_FULL_ERROR=1`` re-raises
     instead, with the whole traceback. Other exceptions (bugs) propagate as before.
+
+    While ``main`` runs, the libraries' notices to each other (:data:`LIBRARY_NOTICES`) are not
+    shown; the warning filters are restored when it returns.
     """
 
     @functools.wraps(main)
     def wrapped(*args: Any, **kwargs: Any) -> Any:
         try:
-            return main(*args, **kwargs)
+            with warnings.catch_warnings():
+                quiet_library_notices()
+                return main(*args, **kwargs)
         except Exception as error:
             cause = user_error(error)
             if cause is None or os.environ.get("HYDRA_FULL_ERROR") == "1" or _in_multirun():
