@@ -3,6 +3,8 @@ the entry points show every warning but the libraries' notices to each other."""
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import subprocess
 import sys
@@ -16,9 +18,10 @@ from helpers import compose_config
 from icg_lightning.checkpoints import CheckpointError, load_checkpoint
 from icg_lightning.data.io import StereoFileError
 from icg_lightning.utils import (
+    LIGHTNING_TIP_LOGGERS,
     entry_point,
+    library_notices_hidden,
     one_line,
-    quiet_library_notices,
     run_benchmarks,
     user_error,
 )
@@ -111,42 +114,58 @@ def test_entry_point_exit_status_and_passthrough(tmp_path, capsys, monkeypatch):
     assert issubclass(CheckpointError, ValueError)
 
 
-def _library_notices_with(quiet: bool) -> list[str]:
-    """The warnings that building a StatefulDataLoader and Lightning's pytree flattening raise."""
+def _notices(hidden: bool, tmp_path: Path) -> tuple[list[str], list[str]]:
+    """The warnings and the Lightning log lines of building a StatefulDataLoader, Lightning's
+    pytree flattening and a Trainer, with :func:`library_notices_hidden` or without."""
+    from lightning.pytorch import Trainer
+    from lightning.pytorch.loggers import CSVLogger
     from lightning.pytorch.utilities._pytree import _tree_flatten
     from torchdata.stateful_dataloader import StatefulDataLoader
 
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        if quiet:
-            quiet_library_notices()
-        StatefulDataLoader([1, 2, 3])
-        _tree_flatten(1.0)
-        # the same text from another module still shows
-        warnings.warn_explicit(
-            "'set_vital' is deprecated", UserWarning, "mine.py", 1, module="mine"
-        )
-    return [f"{w.category.__name__}: {w.message}" for w in caught]
+    lines: list[str] = []
+    handler = logging.Handler()
+    handler.emit = lambda record: lines.append(record.getMessage())
+    lightning_log = logging.getLogger("lightning.pytorch")  # it does not propagate to the root
+    lightning_log.addHandler(handler)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            with library_notices_hidden() if hidden else contextlib.nullcontext():
+                StatefulDataLoader([1, 2, 3])
+                _tree_flatten(1.0)
+                Trainer(logger=CSVLogger(tmp_path), enable_progress_bar=False, max_steps=1)
+                # the same text from another module still shows
+                warnings.warn_explicit("'set_vital' is deprecated", UserWarning, "m.py", 1, "m")
+    finally:
+        lightning_log.removeHandler(handler)
+    return [f"{w.category.__name__}: {w.message}" for w in caught], lines
 
 
-@pytest.mark.parametrize("quiet", [False, True])
-def test_entry_points_hide_only_the_libraries_notices_to_each_other(quiet):
-    """Without the filter both notices appear (when a library stops raising one, this fails and
-    its filter can go); with it only the look-alike from another module is left."""
-    shown = _library_notices_with(quiet)
+@pytest.mark.parametrize("hidden", [False, True])
+def test_entry_points_hide_only_the_libraries_notices_and_tips(tmp_path, hidden):
+    """Without the filters the notices and the tip appear (when a library stops raising one,
+    this fails and its filter can go); with them only the look-alike from another module and
+    Lightning's other lines are left."""
+    shown, lines = _notices(hidden, tmp_path)
     mine = "UserWarning: 'set_vital' is deprecated"
     notices = [
         "UserWarning: 'set_vital' is deprecated, please do not call",
         "FutureWarning: `isinstance(treespec, LeafSpec)` is deprecated, use"
         " `isinstance(treespec, TreeSpec) and treespec.is_leaf()` instead.",
     ]
-    assert shown == ([mine] if quiet else [*notices, mine])
+    assert shown == ([mine] if hidden else [*notices, mine])
+    tips = [line for line in lines if line.startswith("💡 Tip:")]
+    assert len(tips) == (0 if hidden else 1), lines
+    assert "GPU available: False, used: False" in lines
 
 
-def test_entry_point_restores_the_warning_filters():
-    before = list(warnings.filters)
-    assert entry_point(lambda: warnings.filters[0])()[0] == "ignore"  # installed while it runs
-    assert warnings.filters == before
+def test_entry_point_restores_the_warning_filters_and_loggers():
+    filters = list(warnings.filters)
+    loggers = [logging.getLogger(name) for name in LIGHTNING_TIP_LOGGERS]
+    inside = entry_point(lambda: (warnings.filters[0][0], [len(g.filters) for g in loggers]))()
+    assert inside == ("ignore", [1, 1])  # installed while it runs
+    assert warnings.filters == filters
+    assert all(not g.filters for g in loggers)
 
 
 def test_eval_with_nothing_to_evaluate_says_what_to_give(tmp_path):

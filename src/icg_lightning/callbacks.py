@@ -61,7 +61,9 @@ class LastCheckpoint(Callback):
         if self._saved_step == trainer.global_step:
             return
         tmp = self.dirpath / f".{LAST_NAME}.tmp"
-        trainer.save_checkpoint(tmp)  # every rank takes part; rank 0 writes
+        # every rank takes part, rank 0 writes; the whole state (optimizer, loops, callbacks):
+        # resuming needs it (said explicitly, Lightning logs a line on every save otherwise)
+        trainer.save_checkpoint(tmp, weights_only=False)
         if trainer.is_global_zero:
             os.replace(tmp, self.path)
         self._saved_step = trainer.global_step

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import functools
@@ -10,7 +11,7 @@ import logging
 import os
 import sys
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +39,7 @@ __all__ = [
     "tune_cpu",
     "task_wrapper",
     "entry_point",
-    "quiet_library_notices",
+    "library_notices_hidden",
     "user_error",
     "one_line",
     "instantiate_list",
@@ -187,12 +188,34 @@ LIBRARY_NOTICES: tuple[tuple[type[Warning], str, str], ...] = (
     (UserWarning, r"'set_vital' is deprecated", r"torchdata\."),
     (FutureWarning, r"`isinstance\(treespec, LeafSpec\)` is deprecated", r"lightning\.pytorch\."),
 )
+# Lightning's advertisements ("💡 Tip: ... try installing litlogger", a cloud service) come
+# through these loggers on every Trainer; the rest of what they log still shows.
+LIGHTNING_TIP_LOGGERS = (
+    "lightning.pytorch.utilities.rank_zero",
+    "lightning.fabric.utilities.rank_zero",
+)
 
 
-def quiet_library_notices() -> None:
-    """Ignore :data:`LIBRARY_NOTICES` from here on (in the current warnings context)."""
-    for category, message, module in LIBRARY_NOTICES:
-        warnings.filterwarnings("ignore", message=message, category=category, module=module)
+def _not_a_tip(record: logging.LogRecord) -> bool:
+    return not record.getMessage().startswith("💡 Tip:")
+
+
+@contextlib.contextmanager
+def library_notices_hidden() -> Iterator[None]:
+    """While inside: the warnings of :data:`LIBRARY_NOTICES` and Lightning's tips are not shown.
+
+    The warning filters and the loggers are as before on leaving."""
+    loggers = [logging.getLogger(name) for name in LIGHTNING_TIP_LOGGERS]
+    with warnings.catch_warnings():
+        for category, message, module in LIBRARY_NOTICES:
+            warnings.filterwarnings("ignore", message=message, category=category, module=module)
+        for logger in loggers:
+            logger.addFilter(_not_a_tip)
+        try:
+            yield
+        finally:
+            for logger in loggers:
+                logger.removeFilter(_not_a_tip)
 
 
 def entry_point(main: Callable[..., Any]) -> Callable[..., Any]:
@@ -205,15 +228,14 @@ def entry_point(main: Callable[..., Any]) -> Callable[..., Any]:
     printed (no traceback from the task, none from Hydra). ``HYDRA_FULL_ERROR=1`` re-raises
     instead, with the whole traceback. Other exceptions (bugs) propagate as before.
 
-    While ``main`` runs, the libraries' notices to each other (:data:`LIBRARY_NOTICES`) are not
-    shown; the warning filters are restored when it returns.
+    While ``main`` runs, the libraries' notices to each other (:data:`LIBRARY_NOTICES`) and
+    Lightning's tips are not shown (:func:`library_notices_hidden`).
     """
 
     @functools.wraps(main)
     def wrapped(*args: Any, **kwargs: Any) -> Any:
         try:
-            with warnings.catch_warnings():
-                quiet_library_notices()
+            with library_notices_hidden():
                 return main(*args, **kwargs)
         except Exception as error:
             cause = user_error(error)
