@@ -184,7 +184,7 @@ def test_heads_losses_are_float32_under_bf16(tmp_path, data_dir, crops):
     # measured: disp 0.26 %, intra 0.01 %, cross_soft 0.05 %, cross_hard 0.08 % (without the
     # float32 regions the three ICG terms came out bfloat16, 0.3-0.4 % off on 128x256 crops)
     for name in ("disp", "intra", "cross_soft", "cross_hard"):
-        assert float(mixed[name]) == pytest.approx(float(plain[name]), rel=0.02), name
+        assert mixed[name].item() == pytest.approx(plain[name].item(), rel=0.02), name
     mixed["total"].backward()
     grads = [p.grad for p in module.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
