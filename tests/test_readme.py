@@ -32,7 +32,7 @@ OVERRIDE = re.compile(r"[+~]?[a-z_][\w./]*=\S+")
 
 # Inline spans that look like overrides but are not command-line options: keyword arguments of
 # Python calls the prose talks about (a checkpoint loaded with ``strict=True``, ...).
-PYTHON_KEYWORDS = {"strict", "dynamo", "align_corners", "flush_logs_every_n_steps"}
+PYTHON_KEYWORDS = {"strict", "dynamo", "align_corners", "flush_logs_every_n_steps", "weights_only"}
 # Short names the tables use for an option of one group (``resize=0.75`` in the cheaper
 # teachers' table is ``teacher.resize=0.75``). Each must resolve to that group's option.
 SHORT_NAMES = {
