@@ -36,15 +36,25 @@ TINY_SYNTHETIC = [
 
 
 def compose_config(
-    config_name: str, overrides: list[str], root: Path, data_dir: Path | None = None
+    config_name: str,
+    overrides: list[str],
+    root: Path,
+    data_dir: Path | None = None,
+    return_hydra_config: bool = False,
 ) -> DictConfig:
-    """Compose ``conf/<config_name>.yaml`` as the command line would, writing under ``root``."""
+    """Compose ``conf/<config_name>.yaml`` as the command line would, writing under ``root``;
+    with ``return_hydra_config`` the result has ``hydra`` too (its launcher, the group choices),
+    and ``hydra/...`` groups can be overridden."""
     GlobalHydra.instance().clear()
     paths = [f"paths.root_dir={root}", f"paths.output_dir={root / 'out'}"]
     if data_dir is not None:
         paths.append(f"paths.data_dir={data_dir}")
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose(config_name=config_name, overrides=paths + list(overrides))
+        return compose(
+            config_name=config_name,
+            overrides=paths + list(overrides),
+            return_hydra_config=return_hydra_config,
+        )
 
 
 def make_motorcycle_batch() -> dict[str, torch.Tensor]:

@@ -171,14 +171,8 @@ def test_experiments_compose(tmp_path, name):
 
 
 def test_slurm_launcher_composes(tmp_path):
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose(
-            "train", overrides=["hydra/launcher=slurm", "trainer=ddp"], return_hydra_config=True
-        )
+    overrides = ["hydra/launcher=slurm", "trainer=ddp"]
+    cfg = compose_config("train", overrides, tmp_path, return_hydra_config=True)
     assert "submitit" in cfg.hydra.launcher._target_
     assert cfg.hydra.launcher.tasks_per_node == cfg.trainer.devices == 4
 

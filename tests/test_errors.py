@@ -18,6 +18,7 @@ from helpers import compose_config
 from icg_lightning.checkpoints import CheckpointError, load_checkpoint
 from icg_lightning.data.io import StereoFileError
 from icg_lightning.utils import (
+    LIBRARY_NOTICES,
     LIGHTNING_TIP_LOGGERS,
     entry_point,
     library_notices_hidden,
@@ -162,10 +163,17 @@ def test_entry_points_hide_only_the_libraries_notices_and_tips(tmp_path, hidden)
 def test_entry_point_restores_the_warning_filters_and_loggers():
     filters = list(warnings.filters)
     loggers = [logging.getLogger(name) for name in LIGHTNING_TIP_LOGGERS]
-    inside = entry_point(lambda: (warnings.filters[0][0], [len(g.filters) for g in loggers]))()
-    assert inside == ("ignore", [1, 1])  # installed while it runs
+    log_filters = [list(g.filters) for g in loggers]
+    during, during_logs = entry_point(
+        lambda: (list(warnings.filters), [list(g.filters) for g in loggers])
+    )()
+    # installed while it runs: one warning filter per notice in front, one log filter per logger
+    added = during[: len(during) - len(filters)]
+    assert during[len(added) :] == filters
+    assert [f[0] for f in added] == ["ignore"] * len(LIBRARY_NOTICES)
+    assert [len(f) for f in during_logs] == [len(f) + 1 for f in log_filters]
     assert warnings.filters == filters
-    assert all(not g.filters for g in loggers)
+    assert [list(g.filters) for g in loggers] == log_filters
 
 
 def test_eval_with_nothing_to_evaluate_says_what_to_give(tmp_path):

@@ -16,13 +16,11 @@ import shlex
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import Override
 from omegaconf import DictConfig, OmegaConf
 
-from icg_lightning.utils import CONF_DIR
+from helpers import CONF_DIR, compose_config
 
 REPO = CONF_DIR.parent
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
@@ -75,8 +73,11 @@ def documented_commands() -> list[tuple[str, str]]:
     return found
 
 
+COMMANDS = documented_commands()
+
+
 def readme_commands() -> list[str]:
-    return [command for where, command in documented_commands() if where == "README.md"]
+    return [command for where, command in COMMANDS if where == "README.md"]
 
 
 def inline_overrides() -> list[str]:
@@ -93,13 +94,7 @@ def inline_overrides() -> list[str]:
 
 
 def _compose(entry: str, overrides: list[str], root: Path) -> DictConfig:
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose(
-            config_name=ENTRY_CONFIG.get(entry, entry),
-            overrides=[f"paths.root_dir={root}", *overrides],
-            return_hydra_config=True,
-        )
+    return compose_config(ENTRY_CONFIG.get(entry, entry), overrides, root, return_hydra_config=True)
 
 
 def _alternatives(token: str) -> list[str]:
@@ -148,9 +143,7 @@ def _assert_applied(cfg: DictConfig, override: Override) -> None:
     assert value == override.value(), (override.input_line, value)
 
 
-@pytest.mark.parametrize(
-    ("where", "command"), documented_commands(), ids=[f"{w}: {c}" for w, c in documented_commands()]
-)
+@pytest.mark.parametrize(("where", "command"), COMMANDS, ids=[f"{w}: {c}" for w, c in COMMANDS])
 def test_documented_command_composes_and_sets_what_it_says(tmp_path, where, command):
     # ``<run>`` in a path is a placeholder; Hydra's grammar does not take ``<``.
     text = command.replace("<the killed run's folder>", "RUN_DIR")
