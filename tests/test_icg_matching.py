@@ -3,7 +3,12 @@
 import pytest
 import torch
 
-from icg_lightning.icg import batched_ground_truth, ground_truth_matches, target_to_indices
+from icg_lightning.icg import (
+    batched_ground_truth,
+    ground_truth_matches,
+    left_occlusion,
+    target_to_indices,
+)
 
 H, W = 20, 40
 
@@ -42,6 +47,20 @@ def test_occluded_left_point_is_unmatched_and_its_partner_unreached():
     kl = torch.tensor([[10.0, 5.0], [20.0, 8.0]])
     kr = kl - torch.tensor([5.0, 0.0])
     assert _lists(ground_truth_matches(kl, kr, disp, valid, occ)) == ([[0, 0]], [1], [1])
+
+
+def test_occlusion_is_read_from_occ_or_from_noc_valid():
+    valid = torch.tensor([[True, True, True, False]])
+    occ = torch.tensor([[False, True, False, False]])
+    # KITTI / Middlebury: the non-occluded subset of valid; occluded = valid without it.
+    noc_valid = torch.tensor([[True, False, False, False]])
+    assert left_occlusion({"valid": valid, "occ": occ}).tolist() == [[False, True, False, False]]
+    assert left_occlusion({"valid": valid, "noc_valid": noc_valid}).tolist() == [
+        [False, True, True, False]
+    ]
+    both = {"valid": valid, "occ": occ, "noc_valid": noc_valid}
+    assert torch.equal(left_occlusion(both), occ)  # the explicit statement wins
+    assert left_occlusion({"valid": valid}) is None  # Motorcycle: nothing is known
 
 
 def test_warp_leaving_the_image_is_unmatched_left():

@@ -97,6 +97,24 @@ def test_forward_contract_and_stats():
     assert set(only_soft) == {"cross_soft"}
 
 
+def test_ground_truth_reads_the_occlusion_of_noc_valid_as_of_occ():
+    # KITTI and Middlebury state occlusion as noc_valid, SceneFlow as occ: the heads' GT
+    # matches must treat an occluded left keypoint as unmatched under either.
+    _, _, teacher, batch = _fabricate(b=1)
+    icg = ICGHeads(16, intra_layers=1, cross_layers=1, descriptor_dim=16, num_heads=2)
+    x, y = teacher["keypoints_l"][0, 0].long().tolist()
+    occ = torch.zeros_like(batch["valid"])
+    occ[0, 0, y, x] = True
+    plain = icg.ground_truth(teacher, batch)
+    with_occ = icg.ground_truth(teacher, {**batch, "occ": occ})
+    with_noc = icg.ground_truth(teacher, {**batch, "noc_valid": batch["valid"] & ~occ})
+    assert plain[0, 0, :-1].any() and not plain[0, 0, -1]  # visible: left 0 has its match
+    assert torch.equal(with_noc, with_occ)
+    assert with_occ[0, 0, -1] and not with_occ[0, 0, :-1].any()  # occluded: unmatched
+    partner = plain[0, 0, :-1].nonzero().item()
+    assert with_occ[0, -1, partner]  # and its right partner, reached by no one, too (dense GT)
+
+
 @pytest.mark.parametrize("term", ["intra", "cross_soft", "cross_hard"])
 def test_every_loss_reaches_the_features(term):
     fl, fr, teacher, batch = _fabricate()

@@ -33,6 +33,7 @@ from torch.utils.data import IterableDataset
 
 from icg_lightning.icg.assignment import autocast_off, full_precision
 from icg_lightning.icg.losses import mutual_matches
+from icg_lightning.icg.matching import left_occlusion
 from icg_lightning.metrics import DisparityMetrics
 from icg_lightning.models import unary_features
 from icg_lightning.padding import pad_to_multiple, unpad
@@ -361,15 +362,14 @@ class StereoLitModule(pl.LightningModule):
         self._log_epoch_metrics("val", self.val_metrics)
 
     def _test_masks(self, batch: dict[str, Any]) -> dict[str, Tensor]:
-        """The pixel sets of the paper's tables: all, non-occluded, occluded."""
+        """The pixel sets of the paper's tables: all, non-occluded, occluded (the occlusion rule
+        of the GT matches, :func:`~icg_lightning.icg.matching.left_occlusion`)."""
         valid = batch["valid"]
         masks = {"all": valid}
-        if "noc_valid" in batch:
-            masks["noc"] = batch["noc_valid"] & valid
-            masks["occ"] = valid & ~batch["noc_valid"]
-        elif "occ" in batch:
-            masks["noc"] = valid & ~batch["occ"]
-            masks["occ"] = valid & batch["occ"]
+        occ = left_occlusion(batch)
+        if occ is not None:
+            masks["noc"] = valid & ~occ
+            masks["occ"] = valid & occ
         return masks
 
     def on_test_epoch_start(self) -> None:

@@ -12,7 +12,7 @@ from .cross import AttentionDecoder, CosineAssignment, make_cross_decoder, sampl
 from .heads import ICGHeads, trim_keypoint_padding
 from .intra import IntraDecoder, focal_loss, intra_loss
 from .losses import cross_hard_loss, cross_soft_loss, match_precision_recall
-from .matching import batched_ground_truth, ground_truth_matches, target_to_indices
+from .matching import batched_ground_truth, ground_truth_matches, left_occlusion, target_to_indices
 
 __all__ = [
     "trim_keypoint_padding",
@@ -27,6 +27,7 @@ __all__ = [
     "focal_loss",
     "ground_truth_matches",
     "intra_loss",
+    "left_occlusion",
     "match_precision_recall",
     "sample_descriptors",
     "target_to_indices",

@@ -24,7 +24,7 @@ from .intra import (
     keypoint_map,
 )
 from .losses import cross_hard_loss, cross_soft_loss, match_precision_recall
-from .matching import batched_ground_truth
+from .matching import batched_ground_truth, left_occlusion
 
 __all__ = ["ICGHeads", "trim_keypoint_padding"]
 
@@ -165,7 +165,8 @@ class ICGHeads(nn.Module):
                 :func:`icg_lightning.models.unary_features` reads from ``net.features()``).
             teacher_out: the teacher contract (``keypoints_l/r [B,K,2]``, ``kp_mask_l/r [B,K]``,
                 ``scores_l/r [B,K]``, ``interest_l/r [B,1,H,W]``, ``assignment [B,K+1,K+1]``).
-            batch: the training batch; ``disp`` ``[B,1,H,W]``, ``valid``, optional ``occ``.
+            batch: the training batch; ``disp`` ``[B,1,H,W]``, ``valid``, and the occlusion as
+                optional ``occ`` or ``noc_valid`` (:func:`~icg_lightning.icg.matching.left_occlusion`).
 
         Returns:
             ``losses`` (subset of ``intra``, ``cross_soft``, ``cross_hard``; scalars with grad) and
@@ -239,7 +240,7 @@ class ICGHeads(nn.Module):
             teacher_out["kp_mask_r"].bool(),
             batch["disp"],
             batch["valid"],
-            batch.get("occ"),
+            left_occlusion(batch),
             match_tol=self.match_tol,
             unmatched_tol=self.unmatched_tol,
             dense=self.dense_gt,

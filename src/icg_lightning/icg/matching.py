@@ -26,10 +26,29 @@ teachers (SuperPoint: radius 4), so a point beyond it really has no partner.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import torch
 from torch import Tensor
 
-__all__ = ["batched_ground_truth", "ground_truth_matches", "target_to_indices"]
+__all__ = ["batched_ground_truth", "ground_truth_matches", "left_occlusion", "target_to_indices"]
+
+
+def left_occlusion(sample: Mapping[str, Any]) -> Tensor | None:
+    """The left pixels that the right view cannot see (bool, ``valid``'s shape), or None.
+
+    The data contract states occlusion in one of two ways: SceneFlow and the synthetic set give
+    ``occ`` itself (from their two disparities), KITTI (``disp_noc``) and Middlebury
+    (``mask0nocc``) give ``noc_valid``, the non-occluded part of ``valid``; there the occluded
+    pixels are ``valid & ~noc_valid``. None when the sample says neither (Motorcycle), so no
+    keypoint is unmatched for being occluded. ``occ`` wins when both are given.
+    """
+    if sample.get("occ") is not None:
+        return sample["occ"].bool()
+    if sample.get("noc_valid") is not None:
+        return sample["valid"].bool() & ~sample["noc_valid"].bool()
+    return None
 
 
 def ground_truth_matches(
