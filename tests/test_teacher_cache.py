@@ -19,10 +19,12 @@ from icg_lightning.teacher_cache import (
     CachedTeacherDataset,
     TeacherCache,
     TeacherCacheMissError,
+    TeacherCacheReadError,
     build_teacher,
     cache_from_config,
     entry_from_output,
     fill_cache,
+    fill_order,
     sample_teacher_output,
 )
 from icg_lightning.teachers import AlikedLightGlue
@@ -205,6 +207,111 @@ def test_a_missing_entry_says_how_to_fill_it(tmp_path):
         CachedTeacherDataset(_Pairs(files), cache, 8)[0]
     with pytest.raises(ValueError, match="names no left or right file"):
         cache.key({})
+
+
+class _Spy(torch.nn.Module):
+    """A filling teacher that records which pairs it ran (by the left image's sum) and moves."""
+
+    def __init__(self, inner):
+        super().__init__()
+        self.inner, self.max_keypoints = inner, inner.max_keypoints
+        self.calls, self.moves = [], 0
+
+    def to(self, *args, **kwargs):
+        self.moves += 1
+        return self
+
+    def forward(self, left, right):
+        self.calls.append(int(left.sum()))
+        return self.inner(left, right)
+
+
+def _left_sum(files):
+    from icg_lightning.teacher_cache import _read_pair
+
+    return int(_read_pair(files)[0].sum())
+
+
+def test_fill_order_gives_each_process_its_share_first_then_the_rest_from_the_ends():
+    assert fill_order(7) == [0, 1, 2, 3, 4, 5, 6]
+    assert fill_order(7, 0, 2) == [0, 2, 4, 6, 5, 3, 1]
+    assert fill_order(7, 1, 2) == [1, 3, 5, 6, 4, 2, 0]
+    # rank 1 of 3: its share [1, 4], then rank 2's [2, 5] and rank 0's [0, 3, 6], reversed
+    assert fill_order(7, 1, 3) == [1, 4, 5, 2, 6, 3, 0]
+    assert fill_order(2, 2, 3) == [0, 1]  # a rank with no share of its own still helps
+    with pytest.raises(ValueError, match="rank 2 is not one of 2"):
+        fill_order(7, 2, 2)
+
+
+def test_a_second_process_fills_its_share_first_and_moves_no_teacher_when_all_is_found(
+    tmp_path, aliked
+):
+    files = _pair_files(tmp_path, n=3)
+    sums = [_left_sum(f) for f in files]
+    assert len(set(sums)) == 3
+    cache = TeacherCache(tmp_path / "cache", {"max_keypoints": 256})
+    second = _Spy(aliked)
+    # process 1 of 2 alone (its partner not started yet): pair 1, then pair 2, then pair 0
+    assert fill_cache(cache, _Files(files), second, rank=1, world_size=2)["filled"] == 3
+    assert second.calls == [sums[1], sums[2], sums[0]] and second.moves == 1
+    # a process that finds every entry runs nothing and moves nothing (no GPU context)
+    first = _Spy(aliked)
+    assert fill_cache(cache, _Files(files), first, rank=0, world_size=2)["found"] == 3
+    assert first.calls == [] and first.moves == 0
+
+
+def test_a_concatenation_of_datasets_is_cached_through_its_parts(tmp_path, aliked):
+    # KittiMixDataset is a ConcatDataset of two KittiDataset: the cache looks through it
+    files = _pair_files(tmp_path, n=3)
+    mix = torch.utils.data.ConcatDataset([_Files(files[:1]), _Files(files[1:])])
+    cache = TeacherCache(tmp_path / "cache", {"max_keypoints": 256})
+    assert fill_cache(cache, mix, aliked) == {"pairs": 3, "filled": 3, "found": 0}
+
+    class _Pairs(_Files):
+        def __getitem__(self, index):
+            return {"left": torch.zeros(3, 64, 96), "meta": {}}
+
+    mix = torch.utils.data.ConcatDataset([_Pairs(files[:1]), _Pairs(files[1:])])
+    sample = CachedTeacherDataset(mix, cache, 256)[2]
+    direct = sample_teacher_output(cache.load(files[2]), geometry_of(None), (64, 96), 256)
+    assert torch.equal(sample["teacher"]["keypoints_l"], direct["keypoints_l"])
+
+
+def test_an_unreadable_entry_names_its_file_and_a_failed_write_leaves_nothing(tmp_path, aliked):
+    files = _pair_files(tmp_path, n=1)
+    cache = TeacherCache(tmp_path / "cache", {"max_keypoints": 256})
+    fill_cache(cache, _Files(files), aliked)
+    path = cache.path(files[0])
+    path.write_bytes(path.read_bytes()[:100])  # a truncated copy
+    with pytest.raises(TeacherCacheReadError, match=str(path)):
+        cache.load(files[0])
+    path.unlink()
+
+    class _Unwritable:
+        def __reduce_ex__(self, protocol):
+            raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError, match="disk full"):
+        cache.store(files[0], {"keypoints_l": _Unwritable()})
+    assert sorted(p.name for p in cache.folder.iterdir()) == ["settings.json"]
+
+
+def test_weights_left_null_are_keyed_by_the_packaged_files(tmp_path, monkeypatch):
+    import os
+
+    import icg_lightning.teachers.weights as weights
+
+    package = tmp_path / "pretrained_weights"
+    package.mkdir()
+    (package / "aliked-n16.pth").write_bytes(b"v1")
+    monkeypatch.setattr(weights, "packaged_weights_dir", lambda: package)
+    settings = {"max_keypoints": 8, "detector_weights": None, "matcher_weights": None}
+    before = TeacherCache(tmp_path / "cache", settings)
+    assert before.settings["packaged_weights"]["aliked-n16.pth"]["size"] == 2
+    os.utime(package / "aliked-n16.pth", ns=(1, 1))  # another release of the package
+    assert TeacherCache(tmp_path / "cache", settings).folder != before.folder
+    explicit = {"max_keypoints": 8, "detector_weights": str(package / "aliked-n16.pth")}
+    assert "packaged_weights" not in TeacherCache(tmp_path / "cache", explicit).settings
 
 
 def test_teacher_config_options_of_the_cache():

@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
@@ -238,6 +239,15 @@ def test_kitti_and_middlebury_list_their_files(tmp_path):
     assert report.files == 24 and len(report.good) == 22
     assert [(p.path.name, p.problem[:27]) for p in report.problems] == [
         ("000000_10.png", "must be a 16-bit PNG with 1"), ("000002_10.png", "missing file"),
+    ]  # fmt: skip
+    # one sample's files through the concatenation (the teacher cache keys pairs by them)
+    kitti12 = tmp_path / "kitti12/training"
+    assert verify.sample_files(mix, 4)["left"] == kitti15 / "image_2/000001_10.png"
+    assert verify.sample_files(mix, -1)["right"] == kitti15 / "image_3/000002_10.png"
+    subset = torch.utils.data.Subset(mix, [5, 0])
+    assert verify.sample_files(subset, 1)["left"] == kitti12 / "colored_0/000000_10.png"
+    assert [f["left"] for f in verify.dataset_files(subset)] == [
+        kitti15 / "image_2/000002_10.png", kitti12 / "colored_0/000000_10.png",
     ]  # fmt: skip
 
     scene = tmp_path / "MiddEval3/trainingH/Piano"

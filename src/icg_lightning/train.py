@@ -173,7 +173,13 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     metrics: dict[str, Any] = {}
     if cfg.get("train", True) and module.icg is not None and module.icg.needs_teacher:
         # teacher.cache: fill what is missing, then the loader reads the teacher's outputs
-        cache = fill_for_training(cfg.teacher, datamodule)
+        cache = fill_for_training(
+            cfg.teacher,
+            datamodule,
+            trainer.strategy.root_device,
+            rank=trainer.global_rank,
+            world_size=trainer.world_size,
+        )
         if cache is not None:
             datamodule.use_teacher_cache(cache, int(cfg.teacher.max_keypoints))
     if cfg.get("train", True):

@@ -31,6 +31,7 @@ Motorcycle pair shipped in scikit-image) is not verified.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import os
@@ -52,6 +53,7 @@ __all__ = [
     "VerificationError",
     "check_file",
     "dataset_files",
+    "sample_files",
     "should_verify",
     "verify_dataset",
 ]
@@ -174,10 +176,29 @@ def dataset_files(dataset: Dataset) -> list[dict[str, Path]] | None:
     if isinstance(dataset, Subset):
         inner = dataset_files(dataset.dataset)
         return None if inner is None else [inner[i] for i in dataset.indices]
+    if not callable(getattr(dataset, "files", None)):
+        return None
+    return [sample_files(dataset, i) for i in range(len(dataset))]
+
+
+def sample_files(dataset: Dataset, index: int) -> dict[str, Path] | None:
+    """The files sample ``index`` reads (role -> path); None if its dataset names none.
+
+    ``ConcatDataset`` and ``Subset`` are looked through to the part that holds the sample
+    (``KittiMixDataset`` is a concatenation of two ``KittiDataset``).
+    """
+    if isinstance(dataset, ConcatDataset):
+        if index < 0:
+            index += len(dataset)
+        part = bisect.bisect_right(dataset.cumulative_sizes, index)
+        start = dataset.cumulative_sizes[part - 1] if part else 0
+        return sample_files(dataset.datasets[part], index - start)
+    if isinstance(dataset, Subset):
+        return sample_files(dataset.dataset, dataset.indices[index])
     files = getattr(dataset, "files", None)
     if not callable(files):
         return None
-    return [{role: Path(path) for role, path in files(i).items()} for i in range(len(dataset))]
+    return {role: Path(path) for role, path in files(index).items()}
 
 
 def _formats(dataset: Dataset) -> dict[str, str]:
