@@ -23,10 +23,17 @@ task_name: train
 tags: [default]
 seed: 12345
 
-# fit, then test the best checkpoint on data's test split and on each of `test_benchmarks`
+# fit, then test on data's test split and on each of `test_benchmarks`
 # (names of options of the data group; each is evaluated with its own test loader).
 train: true
 test: true
+# the weights `test` evaluates: final (those training ended with) | best (the checkpoint of the
+# lowest optimized_metric). final, because every data config validates on its test split
+# (SceneFlow has no validation split): best would pick the weights on the set it reports.
+test_weights: final
+# options an experiment cannot do without and only its user can give (a checkpoint, a weight
+# file): train stops before building anything while one of them is null (check_required_options)
+required_options: []
 test_benchmarks: [motorcycle]
 ckpt_path: null # resume training from this checkpoint; `last`: the newest last.ckpt under hydra.run.dir
 init_from: null # start from these network weights (fine-tuning); a checkpoint or an exported file

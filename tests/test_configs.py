@@ -9,6 +9,7 @@ from omegaconf import OmegaConf
 
 from helpers import CONF_DIR, compose_config
 from icg_lightning.module import StereoLitModule
+from icg_lightning.train import check_required_options
 from icg_lightning.utils import benchmark_config
 
 
@@ -168,6 +169,36 @@ def test_experiments_compose(tmp_path, name):
         assert (cfg.icg is None) == (row == "baseline")
     if name == "decoder_cross":
         assert cfg.icg.cross_layers == 4
+
+
+@pytest.mark.parametrize("name", ["kitti_gwcnet", "kitti_igev"])
+def test_kitti_fine_tuning_needs_init_from(tmp_path, name):
+    """The paper fine-tunes a SceneFlow model: no silent start from scratch."""
+    cfg = compose_config("train", [f"+experiment={name}"], tmp_path)
+    assert list(cfg.required_options) == ["init_from"] and cfg.init_from is None
+    with pytest.raises(ValueError, match="^init_from must be given"):
+        check_required_options(cfg)
+    if name == "kitti_igev":  # the backbone comes with the SceneFlow checkpoint
+        assert cfg.model.backbone_weights is None
+    check_required_options(
+        compose_config("train", [f"+experiment={name}", "init_from=sf.ckpt"], tmp_path)
+    )
+    check_required_options(
+        compose_config("train", [f"+experiment={name}", "required_options=[]"], tmp_path)
+    )
+
+
+def test_igev_paper_recipe_needs_the_imagenet_backbone(tmp_path):
+    """The official IGEV-Stereo starts from timm's ImageNet MobileNetV2; the model option alone
+    keeps random initialisation."""
+    alone = compose_config("train", ["model=igev_stereo"], tmp_path)
+    assert alone.model.backbone_weights is None and list(alone.required_options) == []
+    check_required_options(alone)
+    cfg = compose_config("train", ["+experiment=sceneflow_igev"], tmp_path)
+    with pytest.raises(ValueError, match="^model.backbone_weights must be given"):
+        check_required_options(cfg)
+    given = ["+experiment=sceneflow_igev", "model.backbone_weights=/w/mobilenetv2_100.pth"]
+    check_required_options(compose_config("train", given, tmp_path))
 
 
 def test_slurm_launcher_composes(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
@@ -38,6 +39,43 @@ def test_baseline_sweep_row_does_not_build_the_teacher(tmp_path, data_dir):
     cfg = compose_config("train", overrides, tmp_path, data_dir)
     metrics = train(cfg)
     assert "train/loss_intra" not in metrics and "train/loss_disp" in metrics
+
+
+@pytest.mark.parametrize("test_weights", ["final", "best"])
+def test_test_weights_chooses_the_final_weights_or_the_best_checkpoint(
+    tmp_path, data_dir, test_weights
+):
+    # two epochs of one batch, validated after each: the two validations differ, and the test
+    # (the same synthetic split) must repeat the last one (final) or the lower one (best)
+    overrides = [
+        "icg=none",
+        "teacher=none",
+        "trainer.max_epochs=2",
+        "trainer.limit_train_batches=1",
+        "logger=csv",
+        "test_benchmarks=[]",
+        f"test_weights={test_weights}",
+        *TINY_SYNTHETIC,
+    ]
+    train(compose_config("train", overrides, tmp_path, data_dir))
+    with (tmp_path / "out" / "csv" / "metrics.csv").open() as f:
+        validated = [float(r["val/epe"]) for r in csv.DictReader(f) if r.get("val/epe")]
+    assert len(validated) == 2 and validated[0] != pytest.approx(validated[1], rel=1e-3)
+    expected = validated[-1] if test_weights == "final" else min(validated)
+    results = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert results["data"]["test/epe"] == pytest.approx(expected, rel=1e-4)
+
+
+def test_a_required_option_and_a_wrong_test_weights_stop_train_before_it_builds(tmp_path, data_dir):
+    cfg = compose_config("train", ["+experiment=kitti_gwcnet"], tmp_path, data_dir)
+    with pytest.raises(ValueError, match=r"^init_from must be given \(KEY=VALUE"):
+        train(cfg)
+    assert not (tmp_path / "out").exists()  # nothing was built or written
+    cfg = compose_config("train", ["test_weights=latest", *TINY_SYNTHETIC], tmp_path, data_dir)
+    with pytest.raises(
+        ValueError, match=r"test_weights=latest: expected one of \('final', 'best'\)"
+    ):
+        train(cfg)
 
 
 @pytest.fixture(scope="module")

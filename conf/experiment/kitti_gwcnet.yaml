@@ -2,8 +2,11 @@
 # Paper Table 5 / Table 2 (GwcNet rows): fine-tune a SceneFlow model on KITTI 2012 + 2015.
 #   python -m icg_lightning.train +experiment=kitti_gwcnet \
 #       init_from=logs/sceneflow_gwcnet/runs/.../checkpoints/last.ckpt data.root=/path/to/kitti
-# 1000 epochs, Adam 1e-3 halved after epochs 200/400/600/700/800. The paper uses GwcNet-g for
-# its KITTI 2015 model and GwcNet-gc otherwise: model=gwcnet_g data=kitti15 for that row.
+# 1000 epochs, Adam 1e-3 halved after epochs 200/400/600/700/800, GwcNet-gc. The paper's KITTI
+# 2015 results use GwcNet-g throughout (GwcNet's own kitti15.sh also starts from a SceneFlow
+# gwcnet-g): pre-train with +experiment=sceneflow_gwcnet model=gwcnet_g, then fine-tune on the
+# same mix:
+#   python -m icg_lightning.train +experiment=kitti_gwcnet model=gwcnet_g init_from=PATH.ckpt
 defaults:
   - override /data: kitti_mix
   - override /model: gwcnet_gc
@@ -15,6 +18,11 @@ defaults:
 task_name: kitti_gwcnet
 tags: [kitti, gwcnet, icg]
 test_benchmarks: []
+# The paper fine-tunes a SceneFlow model, so a forgotten checkpoint must not mean 1000 epochs
+# from scratch: train stops unless init_from=PATH is given (a checkpoint of
+# +experiment=sceneflow_gwcnet with the same model option); required_options=[] trains from
+# scratch on purpose.
+required_options: [init_from]
 trainer:
   max_epochs: 1000
   check_val_every_n_epoch: 50

@@ -12,6 +12,13 @@ defaults:
 task_name: kitti_igev
 tags: [kitti, igev, icg]
 test_benchmarks: []
+# The paper fine-tunes a SceneFlow model, so a forgotten checkpoint must not mean 1000 epochs
+# from scratch: train stops unless init_from=PATH is given (a checkpoint of
+# +experiment=sceneflow_igev); required_options=[] trains from scratch on purpose.
+required_options: [init_from]
+# The MobileNetV2 weights come with the init_from checkpoint: no ImageNet file here.
+model:
+  backbone_weights: null
 trainer:
   max_epochs: 1000
   check_val_every_n_epoch: 50

@@ -14,6 +14,11 @@ defaults:
 task_name: sceneflow_igev
 tags: [sceneflow, igev, icg]
 test_benchmarks: []
+# The official IGEV-Stereo starts its MobileNetV2 from timm's ImageNet mobilenetv2_100 weights
+# (pretrained=True in core/extractor.py), and nothing downloads at run time: train stops unless
+# model.backbone_weights=/path/to/mobilenetv2_100.pth (.pth or .safetensors) is given;
+# required_options=[] starts from random weights (not the paper's recipe).
+required_options: [model.backbone_weights]
 trainer:
   max_epochs: 80
 module:

@@ -5,8 +5,8 @@
     python -m icg_lightning.train -m icg=none,intra,intra_soft,full   # a sweep
 
 Steps: seed; build data module, LightningModule (network + teacher + ICG heads), callbacks,
-loggers and trainer from the config; fit; test the best checkpoint on the data's test split and
-on each of ``test_benchmarks``; write ``results.json`` / ``results.md`` and a disparity picture per
+loggers and trainer from the config; fit; test the final weights (``test_weights=best``: the
+best validated checkpoint) on the data's test split and on each of ``test_benchmarks``; write ``results.json`` / ``results.md`` and a disparity picture per
 benchmark into the run folder. Returns the value of ``optimized_metric`` for Hydra sweepers.
 """
 
@@ -153,9 +153,56 @@ def build(cfg: DictConfig) -> tuple[pl.LightningDataModule, pl.LightningModule]:
     return datamodule, module
 
 
+#: ``test_weights``: what ``test`` evaluates after training (``conf/train.yaml``).
+TEST_WEIGHTS = ("final", "best")
+
+
+def check_required_options(cfg: DictConfig) -> None:
+    """Fail before anything is built when an option of ``required_options`` is null (what an
+    experiment needs and only its user has: KITTI's ``init_from``, the IGEV recipe's ImageNet
+    ``model.backbone_weights``), or when ``test_weights`` is not one of :data:`TEST_WEIGHTS`.
+
+    A list rather than ``???`` values: OmegaConf keeps an earlier value when a later config
+    merges ``???`` onto it, so an experiment cannot make ``conf/train.yaml``'s ``init_from:
+    null`` mandatory that way.
+    """
+    missing = [
+        name for name in cfg.get("required_options") or () if OmegaConf.select(cfg, name) is None
+    ]
+    if missing:
+        raise ValueError(
+            f"{', '.join(missing)} must be given (KEY=VALUE on the command line): this "
+            "experiment needs it, and its config's comment says what it expects "
+            "(required_options=[] runs without it on purpose)"
+        )
+    if cfg.get("test_weights", "final") not in TEST_WEIGHTS:
+        raise ValueError(f"test_weights={cfg.test_weights}: expected one of {TEST_WEIGHTS}")
+
+
+def weights_to_test(cfg: DictConfig, trainer: pl.Trainer) -> str | None:
+    """The checkpoint whose weights ``test`` loads, or None: the weights training ended with.
+
+    ``test_weights=final`` is the default because every data config here validates on its test
+    split (SceneFlow has no validation split, and the synthetic set follows it): the best
+    validated checkpoint would be chosen on the very set it is then reported on. The official
+    IGEV-Stereo evaluates its final weights too. ``best`` (the lowest ``optimized_metric``) is
+    for a data config whose validation set is held out from its test set.
+    """
+    if cfg.get("test_weights", "final") != "best" or not cfg.get("train", True):
+        return None
+    best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
+    if not best:
+        log.warning(
+            "test_weights=best, but no best checkpoint (no validation ran?): "
+            "testing the final weights"
+        )
+    return best or None
+
+
 @task_wrapper
 def train(cfg: DictConfig) -> dict[str, Any]:
     """Fit and test according to ``cfg``; returns the collected metrics."""
+    check_required_options(cfg)
     tune_cpu(cfg)
     out_dir = Path(cfg.paths.output_dir)
     write_run_info(cfg, out_dir)
@@ -193,13 +240,13 @@ def train(cfg: DictConfig) -> dict[str, Any]:
             (out_dir / "data_stream.json").write_text(json.dumps(module.stream_record))
 
     if cfg.get("test", True):
-        best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
+        best = weights_to_test(cfg, trainer)
         if best:
             log.info("testing the best checkpoint: %s", best)
             state = torch.load(best, map_location="cpu", weights_only=False)["state_dict"]
             module.load_state_dict(state)
         elif cfg.get("train", True):
-            log.warning("no best checkpoint (no validation ran?): testing the current weights")
+            log.info("testing the final weights of training")
         # the data module just trained on is tested first, not built again
         results, datamodules = run_benchmarks(module, cfg, datamodule, eval_trainer_kwargs(cfg))
         if not cfg.trainer.get("fast_dev_run"):
