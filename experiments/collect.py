@@ -7,9 +7,10 @@ Each job folder of the sweep holds ``.hydra/overrides.yaml`` (what the job chang
 ``.hydra/hydra.yaml`` (the config choices it ran with) and ``results.json`` (``{benchmark:
 {metric: value}}``, written by ``train`` and ``eval``). One row per job and benchmark; the
 columns are the sweep's overrides, then the metrics asked for. When a job is a row of one of
-the paper's SceneFlow tables (Table 4: components, GwcNet and IGEV-Stereo; Table 6: decoder
-depth; Table 7: non-occluded / occluded EPE) and was evaluated on SceneFlow, the paper's value
-of each metric and our difference to it stand beside ours (``paper <metric>``, ``Δ <metric>``).
+the paper's SceneFlow tables (Table 4: components, GwcNet and IGEV-Stereo; Table 6:
+non-occluded / occluded EPE; Table 7: decoder depth) and was evaluated on SceneFlow, the
+paper's value of each metric and our difference to it stand beside ours (``paper <metric>``,
+``Δ <metric>``).
 """
 
 from __future__ import annotations
@@ -23,8 +24,8 @@ import yaml
 __all__ = ["PAPER", "collect", "markdown_table", "paper_values"]
 
 # The published figures, from the paper's LaTeX source (tables "tab:ablation",
-# "tab:decoder", "tab:intra-cross"): EPE in px, >3px in %. Our keys: test/epe, test/bad3,
-# test_noc/epe, test_occ/epe.
+# "tab:intra-cross", "tab:decoder"; LaTeX numbers them 4, 6 and 7 by source order): EPE in px,
+# >3px in %. Our keys: test/epe, test/bad3, test_noc/epe, test_occ/epe.
 PAPER = {
     # Table 4, GwcNet: L_intra, + L_cross_soft, + L_cross_hard
     ("table4", "gwcnet", "none"): {"test/epe": 0.765, "test/bad3": 3.30},
@@ -36,17 +37,17 @@ PAPER = {
     ("table4", "igev", "intra"): {"test/epe": 0.452, "test/bad3": 2.37},
     ("table4", "igev", "intra_soft"): {"test/epe": 0.449, "test/bad3": 2.36},
     ("table4", "igev", "full"): {"test/epe": 0.447, "test/bad3": 2.34},
-    # Table 6, GwcNet: intra-view decoder depth (L_intra only), cross-view depth (full method)
-    ("table6", "intra", 1): {"test/epe": 0.631, "test/bad3": 2.74},
-    ("table6", "intra", 2): {"test/epe": 0.615, "test/bad3": 2.61},
-    ("table6", "intra", 4): {"test/epe": 0.623, "test/bad3": 2.68},
-    ("table6", "cross", 0): {"test/epe": 0.617, "test/bad3": 2.61},
-    ("table6", "cross", 4): {"test/epe": 0.597, "test/bad3": 2.55},
-    ("table6", "cross", 6): {"test/epe": 0.606, "test/bad3": 2.58},
-    # Table 7, GwcNet: EPE on non-occluded and occluded pixels
-    ("table7", "gwcnet", "none"): {"test_noc/epe": 0.413, "test_occ/epe": 2.58},
-    ("table7", "gwcnet", "intra"): {"test_noc/epe": 0.334, "test_occ/epe": 2.08},
-    ("table7", "gwcnet", "full"): {"test_noc/epe": 0.318, "test_occ/epe": 2.02},
+    # Table 6, GwcNet: EPE on non-occluded and occluded pixels
+    ("table6", "gwcnet", "none"): {"test_noc/epe": 0.413, "test_occ/epe": 2.58},
+    ("table6", "gwcnet", "intra"): {"test_noc/epe": 0.334, "test_occ/epe": 2.08},
+    ("table6", "gwcnet", "full"): {"test_noc/epe": 0.318, "test_occ/epe": 2.02},
+    # Table 7, GwcNet: intra-view decoder depth (L_intra only), cross-view depth (full method)
+    ("table7", "intra", 1): {"test/epe": 0.631, "test/bad3": 2.74},
+    ("table7", "intra", 2): {"test/epe": 0.615, "test/bad3": 2.61},
+    ("table7", "intra", 4): {"test/epe": 0.623, "test/bad3": 2.68},
+    ("table7", "cross", 0): {"test/epe": 0.617, "test/bad3": 2.61},
+    ("table7", "cross", 4): {"test/epe": 0.597, "test/bad3": 2.55},
+    ("table7", "cross", 6): {"test/epe": 0.606, "test/bad3": 2.58},
 }
 DEFAULT_LAYERS = {"intra_layers": 2, "cross_layers": 4}
 
@@ -69,7 +70,7 @@ def paper_values(choices: dict[str, object]) -> tuple[str, dict[str, float]] | N
 
     A job matches only with the paper's settings: a SceneFlow data option, a GwcNet or IGEV
     model, one of the four ``icg`` options and no weight override; decoder depths other than
-    the defaults match only within the Table 6 experiments.
+    the defaults match only within the Table 7 experiments.
     """
     if not str(choices.get("data", "")).startswith("sceneflow"):
         return None
@@ -85,18 +86,18 @@ def paper_values(choices: dict[str, object]) -> tuple[str, dict[str, float]] | N
     layers = {k: int(choices.get(f"icg.{k}", v)) for k, v in DEFAULT_LAYERS.items()}
     experiment = str(choices.get("experiment", ""))
     if experiment == "decoder_intra" and family == "gwcnet" and icg == "intra":
-        key = ("table6", "intra", layers["intra_layers"])
-        return (f"Table 6, intra {key[2]} layers", PAPER[key]) if key in PAPER else None
+        key = ("table7", "intra", layers["intra_layers"])
+        return (f"Table 7, intra {key[2]} layers", PAPER[key]) if key in PAPER else None
     if experiment == "decoder_cross" and family == "gwcnet" and icg == "full":
-        key = ("table6", "cross", layers["cross_layers"])
-        return (f"Table 6, cross {key[2]} layers", PAPER[key]) if key in PAPER else None
+        key = ("table7", "cross", layers["cross_layers"])
+        return (f"Table 7, cross {key[2]} layers", PAPER[key]) if key in PAPER else None
     if layers != DEFAULT_LAYERS:
         return None
     values = dict(PAPER[("table4", family, icg)])
     label = f"Table 4, {family} {icg}"
-    if ("table7", family, icg) in PAPER:
-        values.update(PAPER[("table7", family, icg)])
-        label += " / Table 7"
+    if ("table6", family, icg) in PAPER:
+        values.update(PAPER[("table6", family, icg)])
+        label += " / Table 6"
     return label, values
 
 

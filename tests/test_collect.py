@@ -60,19 +60,19 @@ def test_paper_values_stand_beside_ours(tmp_path):
     synthetic = dict(sceneflow, data="synthetic")
     _paper_job(tmp_path, 4, synthetic, ["icg=none"], {"synthetic": ours})
     rows = collect(tmp_path)
-    assert rows[0]["paper"][0] == "Table 4, gwcnet none / Table 7"
+    assert rows[0]["paper"][0] == "Table 4, gwcnet none / Table 6"
     assert rows[1]["paper"] == (
         "Table 4, gwcnet intra_soft",
         {"test/epe": 0.608, "test/bad3": 2.56},
     )
-    assert rows[2]["paper"][0] == "Table 6, intra 4 layers"
+    assert rows[2]["paper"][0] == "Table 7, intra 4 layers"
     assert rows[3]["paper"] is None and rows[4]["paper"] is None
     table = markdown_table(rows, ["test/epe", "test_occ/epe"]).splitlines()
     assert table[0] == (
         "| job | overrides | benchmark | test/epe | test_occ/epe | paper test/epe | Δ test/epe "
         "| paper test_occ/epe | Δ test_occ/epe | paper row |"
     )
-    # 0.700 - 0.765 and 2.50 - 2.58 (Table 7, GwcNet baseline)
-    assert table[2].endswith("| 0.765 | -0.065 | 2.580 | -0.080 | Table 4, gwcnet none / Table 7 |")
-    assert table[4].endswith("| 0.623 | +0.077 |  |  | Table 6, intra 4 layers |")
+    # 0.700 - 0.765 and 2.50 - 2.58 (Table 6, GwcNet baseline)
+    assert table[2].endswith("| 0.765 | -0.065 | 2.580 | -0.080 | Table 4, gwcnet none / Table 6 |")
+    assert table[4].endswith("| 0.623 | +0.077 |  |  | Table 7, intra 4 layers |")
     assert table[6].endswith("|  |  |  |  |  |")

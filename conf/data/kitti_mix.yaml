@@ -5,7 +5,9 @@
 # Protocol: the KITTI servers score the testing/ folders (2012: 2-noc / 2-all / 3-noc / 3-all %,
 # 2015: D1-bg / D1-fg / D1-all % on all and noc pixels). Locally: train = both training folders
 # minus GwcNet's validation frames (2012: 180-193, 2015: 20 frames), val and test = those held-out
-# frames, one loader per year (EPE and >3px / D1 logged per loader).
+# frames, one loader per year (EPE and >3px / D1 logged per loader). A submission model trains on
+# all 394 pairs: data.train_dataset.split=all (val_ids is then unused; val and test still read the
+# held-out frames, which training has now seen).
 # Augmentation: GwcNet's random 256x512 crop, batch 16 (per device with DDP); IGEV-Stereo's
 # recipe is data=kitti_mix_igev.
 defaults:

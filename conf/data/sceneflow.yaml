@@ -1,9 +1,13 @@
 # Real SceneFlow (FlyingThings3D + Monkaa + Driving finalpass, 35,454 train / 4,370 test pairs)
 # as the archives unpack: root/{FlyingThings3D,Monkaa,Driving}/{frames_finalpass,disparity}/...
-# GwcNet's recipe: random 256x512 crops for training, full 540x960 frames at test,
-# batch size 16 in total (the default of GwcNet's main.py, which its sceneflow.sh keeps; split it
-# over devices: with DDP batch_size is per device, e.g. 2 per GPU on 8 GPUs).
-# Evaluation counts pixels with 0 < gt < 192 (max_disp_valid).
+# Training, GwcNet's recipe: random 256x512 crops, batch size 16 in total (the default of GwcNet's
+# main.py, which its sceneflow.sh keeps; split it over devices: with DDP batch_size is per device,
+# e.g. 2 per GPU on 8 GPUs).
+# Test, IGEV-Stereo's evaluate_stereo.py protocol: full 540x960 frames, padded to a multiple of 32
+# (protocol.pad_multiple) and cropped back; metrics on pixels with 0 < gt < 192 (max_disp_valid),
+# per image, averaged over every image (one without such a pixel, if any, is skipped). GwcNet's own
+# test differs: it crops each pair to its bottom-right 960x512 (the top 28 rows dropped) and skips
+# an image whose 0 < gt < 192 pixels are under 10 % of its gt > 0 pixels (utils/metrics.py).
 defaults:
   # the training augmentation: an option of data/transform (random_crop, igev_dense, igev_sparse)
   - transform@train_dataset.transform: random_crop

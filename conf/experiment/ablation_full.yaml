@@ -3,7 +3,9 @@
 #   python -m icg_lightning.train +experiment=ablation_full data.root=/path/to/sceneflow
 # All four rows as one sweep:
 #   python -m icg_lightning.train -m +experiment=ablation_full icg=none,intra,intra_soft,full
-# With model=igev_stereo optim=igev trainer.max_epochs=80 the same rows give the IGEV-Stereo half.
+# The IGEV-Stereo half needs IGEV's data recipe too (data=sceneflow_igev: IGEVAugment 320x736,
+# batch 8), so it is a sweep of its own experiment, not model=igev_stereo on this one:
+#   python -m icg_lightning.train -m +experiment=sceneflow_igev icg=none,intra,intra_soft,full
 defaults:
   - sceneflow_gwcnet
   - override /icg: full

@@ -1,5 +1,5 @@
 # @package _global_
-# Paper Table 6, cross-view decoder depth (GwcNet, full method):
+# Paper Table 7, cross-view decoder depth (GwcNet, full method):
 #   python -m icg_lightning.train -m +experiment=decoder_cross icg.cross_layers=0,4,6
 # With 0 layers the assignment is cosine similarity + softmax (paper sec. 4.4).
 defaults:
