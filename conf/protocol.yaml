@@ -2,3 +2,7 @@
 protocol:
   max_disp: 192 # metrics count the pixels with valid & gt < max_disp (SceneFlow's protocol)
   pad_multiple: 32 # test-time inputs are padded (replicate, top and right) to this multiple
+  # per-image values to a set's: per_image (GwcNet's, the mean over images) | pooled (every
+  # pixel alike) | outliers_pooled (IGEV-Stereo's evaluate_stereo.py on SceneFlow and KITTI:
+  # EPE per image, bad-N and D1 over all pixels; the IGEV experiments set it)
+  reduction: per_image

@@ -201,6 +201,19 @@ def test_igev_paper_recipe_needs_the_imagenet_backbone(tmp_path):
     check_required_options(compose_config("train", given, tmp_path))
 
 
+@pytest.mark.parametrize(
+    ("experiment", "reduction"),
+    [("sceneflow_igev", "outliers_pooled"), ("kitti_igev", "outliers_pooled"),
+     ("sceneflow_gwcnet", "per_image"), ("kitti_gwcnet", "per_image")],
+)  # fmt: skip
+def test_each_baseline_is_scored_as_its_official_evaluation(tmp_path, experiment, reduction):
+    """IGEV-Stereo's evaluate_stereo.py pools the outliers; GwcNet averages every metric per image."""
+    cfg = compose_config("train", [f"+experiment={experiment}"], tmp_path)
+    assert cfg.module.eval_reduction == reduction
+    module = hydra.utils.instantiate(cfg.module, net=torch.nn.Identity(), teacher=None, icg=None)
+    assert module._metric(module.test_metrics, "0").reduction == reduction
+
+
 def test_slurm_launcher_composes(tmp_path):
     overrides = ["hydra/launcher=slurm", "trainer=ddp"]
     cfg = compose_config("train", overrides, tmp_path, return_hydra_config=True)

@@ -43,6 +43,19 @@ def test_per_image_mean_versus_pooled():
     pooled = disparity_metrics(pred, gt, valid, reduction="pooled")
     assert per_image["epe"].item() == pytest.approx((1.0 + 3.0) / 2)
     assert pooled["epe"].item() == pytest.approx((4 * 1.0 + 3.0) / 5)
+    # bad-2: image 0 has no pixel over 2 px, image 1 its only one: 50 % per image, 20 % pooled
+    assert per_image["bad2"].item() == pytest.approx(50.0)
+    assert pooled["bad2"].item() == pytest.approx(20.0)
+    # IGEV-Stereo's evaluate_stereo.py: EPE per image, the outliers pooled
+    igev = disparity_metrics(pred, gt, valid, reduction="outliers_pooled")
+    assert igev["epe"].item() == pytest.approx(2.0) and igev["bad2"].item() == pytest.approx(20.0)
+    metric = DisparityMetrics(reduction="outliers_pooled")
+    metric.update(pred[:1], gt[:1], valid[:1])
+    metric.update(pred[1:], gt[1:], valid[1:])
+    got = metric.compute()
+    assert got["epe"].item() == pytest.approx(2.0) and got["bad2"].item() == pytest.approx(20.0)
+    with pytest.raises(ValueError, match="reduction must be one of"):
+        DisparityMetrics(reduction="mean")
 
 
 def test_image_without_valid_pixels_is_skipped_and_nan_when_alone():

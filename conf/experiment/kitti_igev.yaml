@@ -12,6 +12,9 @@ defaults:
 task_name: kitti_igev
 tags: [kitti, igev, icg]
 test_benchmarks: []
+# IGEV-Stereo's evaluate_stereo.py: EPE per image, the outlier percentages over all pixels
+protocol:
+  reduction: outliers_pooled
 # The paper fine-tunes a SceneFlow model, so a forgotten checkpoint must not mean 1000 epochs
 # from scratch: train stops unless init_from=PATH is given (a checkpoint of
 # +experiment=sceneflow_igev); required_options=[] trains from scratch on purpose.

@@ -14,6 +14,9 @@ defaults:
 task_name: sceneflow_igev
 tags: [sceneflow, igev, icg]
 test_benchmarks: []
+# IGEV-Stereo's evaluate_stereo.py: EPE per image, the outlier percentages over all pixels
+protocol:
+  reduction: outliers_pooled
 # The official IGEV-Stereo starts its MobileNetV2 from timm's ImageNet mobilenetv2_100 weights
 # (pretrained=True in core/extractor.py), and nothing downloads at run time: train stops unless
 # model.backbone_weights=/path/to/mobilenetv2_100.pth (.pth or .safetensors) is given;

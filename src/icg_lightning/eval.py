@@ -58,6 +58,7 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
         teacher=teacher,
         icg=icg,
         eval_max_disp=cfg.eval_max_disp,
+        eval_reduction=cfg.get("eval_reduction", "per_image"),
         eval_pad_multiple=cfg.eval_pad_multiple,
     )
     results, datamodules = run_benchmarks(

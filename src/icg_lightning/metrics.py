@@ -4,7 +4,9 @@ All metrics are computed on ``valid & (gt < max_disp)`` (and ``gt > 0`` is impli
 The reported number is the *per-image mean*: each metric is computed over the masked pixels of one
 image, then averaged over the images (the convention of GwcNet, IGEV-Stereo and OpenStereo). Images
 with no evaluable pixel are skipped, not counted as zero. The pooled variant (every pixel of the
-dataset weighted equally) is available through ``reduction="pooled"``.
+dataset weighted equally) is available through ``reduction="pooled"``, and
+``reduction="outliers_pooled"`` is IGEV-Stereo's SceneFlow and KITTI evaluation
+(``evaluate_stereo.py``): EPE per image, the outlier percentages (bad-N, D1) over all pixels.
 
 * ``epe``: mean absolute disparity error, pixels.
 * ``bad1``, ``bad2``, ``bad3``: percent of pixels with error > 1, 2, 3 px.
@@ -23,6 +25,18 @@ from torchmetrics.utilities import dim_zero_cat
 __all__ = ["METRIC_NAMES", "disparity_metrics", "per_image_metrics", "DisparityMetrics"]
 
 METRIC_NAMES = ("epe", "bad1", "bad2", "bad3", "d1")
+#: How per-image values become a dataset's (module docstring).
+REDUCTIONS = ("per_image", "pooled", "outliers_pooled")
+
+
+def _check_reduction(reduction: str) -> None:
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
+
+
+def _pooled(name: str, reduction: str) -> bool:
+    """Whether metric ``name`` is pooled over pixels under ``reduction`` (else per image)."""
+    return reduction == "pooled" or (reduction == "outliers_pooled" and name != "epe")
 
 
 def _as_batch(x: Tensor, name: str) -> Tensor:
@@ -73,16 +87,15 @@ def per_image_metrics(
 
 
 def _finish(sums: dict[str, Tensor], counts: Tensor, reduction: str) -> dict[str, Tensor]:
+    _check_reduction(reduction)
     out = {}
     for name, s in sums.items():
         scale = 1.0 if name == "epe" else 100.0
-        if reduction == "pooled":
+        if _pooled(name, reduction):
             value = s.sum() / counts.sum().clamp(min=1)
-        elif reduction == "per_image":
+        else:
             keep = counts > 0
             value = (s[keep] / counts[keep]).mean() if keep.any() else s.new_tensor(float("nan"))
-        else:
-            raise ValueError(f"reduction must be 'per_image' or 'pooled', got {reduction!r}")
         out[name] = value * scale
     return out
 
@@ -101,7 +114,8 @@ def disparity_metrics(
         valid: bool mask, same shape.
         max_disp: upper bound on the evaluated ground truth (SceneFlow protocol: 192).
         reduction: ``"per_image"`` (mean over images of per-image values, the reported
-            number) or ``"pooled"`` (all pixels weighted equally).
+            number), ``"pooled"`` (all pixels weighted equally) or ``"outliers_pooled"``
+            (EPE per image, the others pooled: IGEV-Stereo's SceneFlow / KITTI evaluation).
 
     Returns:
         ``{"epe": px, "bad1": %, "bad2": %, "bad3": %, "d1": %}`` as 0-d tensors; NaN when no
@@ -121,7 +135,8 @@ def disparity_metrics(
 class DisparityMetrics(Metric):
     """Accumulates :func:`disparity_metrics` over a dataset, exact across DDP ranks.
 
-    ``compute()`` returns the per-image mean (``reduction="per_image"``) or the pooled value.
+    ``compute()`` returns the per-image mean (``reduction="per_image"``), the pooled value
+    (``"pooled"``), or IGEV-Stereo's mix (``"outliers_pooled"``: EPE per image, the rest pooled).
 
     Exact distributed evaluation: under DDP, Lightning's ``DistributedSampler`` pads the eval
     set so that every rank gets the same number of batches, by repeating the first samples
@@ -147,8 +162,7 @@ class DisparityMetrics(Metric):
 
     def __init__(self, max_disp: float | None = 192, reduction: str = "per_image", **kwargs):
         super().__init__(**kwargs)
-        if reduction not in ("per_image", "pooled"):
-            raise ValueError(f"reduction must be 'per_image' or 'pooled', got {reduction!r}")
+        _check_reduction(reduction)
         self.max_disp = max_disp
         self.reduction = reduction
         # One entry per image; "cat" gathers every rank's rows at compute time.
@@ -204,9 +218,9 @@ class DisparityMetrics(Metric):
         out = {}
         for name in METRIC_NAMES:
             scale = 1.0 if name == "epe" else 100.0
-            if self.reduction == "per_image":
-                value = (sums[name][evaluated] / pixels[evaluated]).sum() / evaluated.sum()
-            else:
+            if _pooled(name, self.reduction):
                 value = sums[name].sum() / pixels.sum()
+            else:
+                value = (sums[name][evaluated] / pixels[evaluated]).sum() / evaluated.sum()
             out[name] = (value * scale).float()
         return out

@@ -79,6 +79,8 @@ class StereoLitModule(pl.LightningModule):
             ``total_steps`` gets ``trainer.estimated_stepping_batches``.
         scheduler_interval: ``"epoch"`` or ``"step"``.
         eval_max_disp: metrics are computed on ``valid & gt < eval_max_disp``.
+        eval_reduction: how per-image metrics become a set's
+            (:data:`~icg_lightning.metrics.REDUCTIONS`; ``protocol.reduction``).
         eval_pad_multiple: validation/test inputs are padded to this multiple (replicate).
         image_log_every_n_steps: TensorBoard pictures every N training steps (0: never).
         grad_ratio_every_n_steps: every N training steps, log for each enabled ICG term the
@@ -97,6 +99,7 @@ class StereoLitModule(pl.LightningModule):
         scheduler: Callable[..., Any] | None = None,
         scheduler_interval: str = "epoch",
         eval_max_disp: float = 192,
+        eval_reduction: str = "per_image",
         eval_pad_multiple: int = 32,
         image_log_every_n_steps: int = 200,
         grad_ratio_every_n_steps: int = 50,
@@ -122,6 +125,7 @@ class StereoLitModule(pl.LightningModule):
             )
         self.scheduler_interval = scheduler_interval
         self.eval_max_disp = eval_max_disp
+        self.eval_reduction = eval_reduction
         self.eval_pad_multiple = eval_pad_multiple
         self.image_log_every_n_steps = image_log_every_n_steps
         if grad_ratio_every_n_steps < 0:
@@ -289,7 +293,9 @@ class StereoLitModule(pl.LightningModule):
 
     def _metric(self, store: nn.ModuleDict, key: str) -> DisparityMetrics:
         if key not in store:
-            store[key] = DisparityMetrics(max_disp=self.eval_max_disp).to(self.device)
+            store[key] = DisparityMetrics(
+                max_disp=self.eval_max_disp, reduction=self.eval_reduction
+            ).to(self.device)
         return store[key]
 
     def _eval_loader(self, stage: str, dataloader_idx: int) -> Any:
