@@ -202,6 +202,22 @@ def test_igev_paper_recipe_needs_the_imagenet_backbone(tmp_path):
 
 
 @pytest.mark.parametrize(
+    ("experiment", "precision"),
+    [("sceneflow_gwcnet", "32-true"), ("ablation_intra", "32-true"), ("decoder_cross", "32-true"),
+     ("kitti_gwcnet", "32-true"), ("sceneflow_igev", "bf16-mixed"), ("kitti_igev", "bf16-mixed")],
+)  # fmt: skip
+def test_each_baseline_trains_at_its_official_precision(tmp_path, experiment, precision):
+    """GwcNet's main.py trains in float32, IGEV-Stereo's train_stereo.py under autocast; the
+    experiment's precision holds under trainer=ddp too."""
+    assert (
+        compose_config("train", [f"+experiment={experiment}"], tmp_path).trainer.precision
+        == precision
+    )
+    ddp = compose_config("train", [f"+experiment={experiment}", "trainer=ddp"], tmp_path)
+    assert ddp.trainer.precision == precision and ddp.trainer.strategy == "ddp"
+
+
+@pytest.mark.parametrize(
     ("experiment", "reduction"),
     [("sceneflow_igev", "outliers_pooled"), ("kitti_igev", "outliers_pooled"),
      ("sceneflow_gwcnet", "per_image"), ("kitti_gwcnet", "per_image")],

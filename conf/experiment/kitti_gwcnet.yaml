@@ -24,5 +24,8 @@ test_benchmarks: []
 # scratch on purpose.
 required_options: [init_from]
 trainer:
+  # GwcNet trains in float32 (its main.py has no autocast); trainer=gpu's bf16-mixed is
+  # IGEV-Stereo's kind of recipe (its train_stereo.py runs under autocast)
+  precision: 32-true
   max_epochs: 1000
   check_val_every_n_epoch: 50

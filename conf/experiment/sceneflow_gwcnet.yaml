@@ -16,6 +16,9 @@ task_name: sceneflow_gwcnet
 tags: [sceneflow, gwcnet, icg]
 test_benchmarks: []
 trainer:
+  # GwcNet trains in float32 (its main.py has no autocast); trainer=gpu's bf16-mixed is
+  # IGEV-Stereo's kind of recipe (its train_stereo.py runs under autocast)
+  precision: 32-true
   max_epochs: 64
 module:
   image_log_every_n_steps: 1000
