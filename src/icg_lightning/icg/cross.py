@@ -72,6 +72,12 @@ def sample_descriptors(feats: Tensor, keypoints: Tensor, stride: int) -> Tensor:
     With ``align_corners=False`` grid coordinate -1 is the left edge of the feature map, which is
     the left edge (``x = -0.5``) of the image, hence ``g = 2 (x + 0.5) / (s w) - 1``.
     ``padding_mode="border"`` keeps keypoints in the outer half cell from mixing with zeros.
+    This is the convention of SuperPoint's descriptor sampling. It is a convention, not the
+    networks' geometry: GwcNet's stride-2 3x3 convolutions (padding 1) centre cell ``u`` near
+    input pixel ``s*u`` (the input-gradient centroid of ``gwcnet_cpu``'s cell 12 lies at
+    x = 48.2 against the 49.5 assumed here, a review's measurement of 2026-12-21). The offset,
+    1.5 px at stride 4, is the same in both views, so left and right descriptors of a
+    correspondence stay sampled alike; it was kept so that the committed runs stay comparable.
 
     Any memory layout: on the CPU ``ICGHeads`` hands channels-last maps, for which
     ``grid_sample`` forward + backward is cheaper (the bench's batch, 2 views of
