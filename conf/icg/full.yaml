@@ -10,6 +10,8 @@ lambda_cross_soft: 0.5
 lambda_cross_hard: 0.5
 descriptor_dim: 128 # width of D_cross
 num_heads: 4
+# the student's Sinkhorn: 20, the default of SuperGlue's match_pairs.py (its model's own
+# default, 100, is what the SuperGlue teacher keeps); see AttentionDecoder's docstring
 sinkhorn_iters: 20
 use_scores: true # teacher keypoint scores enter the keypoint encoder
 match_tol: 2.0 # px: a GT match is the mutual nearest right keypoint within this distance

@@ -343,7 +343,11 @@ class AttentionDecoder(nn.Module):
         num_layers: self+cross layer pairs (paper: 4; ablation 4, 6), at least 1.
         dim: descriptor width after projection.
         num_heads: attention heads.
-        sinkhorn_iters: Sinkhorn iterations.
+        sinkhorn_iters: Sinkhorn iterations. 20 (the paper is silent): the default of
+            SuperGlue's ``match_pairs.py``; its model's default, 100, is kept by the SuperGlue
+            teacher. Measured on ``[4, 150, 150]`` scores with 100 planted pairs: 20 and 100
+            iterations give the same ``P'`` to float precision while the planted pairs score up to
+            5 above the rest, and differ by up to 0.026 (real rows sum to 1 within 3.4 %) at 15.
         use_scores: feed the teacher's keypoint scores to the keypoint encoder (as SuperGlue does).
 
     ``per_image_attention`` (attribute): how the attention runs, see :class:`ViewTokens`
