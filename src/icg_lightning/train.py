@@ -6,8 +6,9 @@
 
 Steps: seed; build data module, LightningModule (network + teacher + ICG heads), callbacks,
 loggers and trainer from the config; fit; test the final weights (``test_weights=best``: the
-best validated checkpoint) on the data's test split and on each of ``test_benchmarks``; write ``results.json`` / ``results.md`` and a disparity picture per
-benchmark into the run folder. Returns the value of ``optimized_metric`` for Hydra sweepers.
+best validated checkpoint) on the data's test split and on each of ``test_benchmarks``; write
+``results.json`` / ``results.md`` and a disparity picture per benchmark into the run folder.
+Returns the value of ``optimized_metric`` for Hydra sweepers.
 """
 
 from __future__ import annotations
@@ -184,8 +185,9 @@ def weights_to_test(cfg: DictConfig, trainer: pl.Trainer) -> str | None:
 
     ``test_weights=final`` is the default because every data config here validates on its test
     split (SceneFlow has no validation split, and the synthetic set follows it): the best
-    validated checkpoint would be chosen on the very set it is then reported on. The official
-    IGEV-Stereo evaluates its final weights too. ``best`` (the lowest ``optimized_metric``) is
+    validated checkpoint would be chosen on the very set it is then reported on. IGEV-Stereo's
+    ``train_stereo.py`` keeps no best checkpoint either: its model is the weights it ends with.
+    ``best`` (the lowest ``optimized_metric``) is
     for a data config whose validation set is held out from its test set.
     """
     if cfg.get("test_weights", "final") != "best" or not cfg.get("train", True):
