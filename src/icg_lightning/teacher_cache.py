@@ -38,7 +38,8 @@ Several processes (DDP ranks, SLURM tasks) may fill one cache at once: each fill
 the pairs first (``rank``, ``world_size``), then whatever is still missing of the others' shares,
 from their ends, so that no process waits for another (Lightning's DDP launcher starts the other
 ranks only after rank 0 has filled everything) and every process ends with the whole cache. Two
-processes that compute the same pair write the same entry. ``settings.json`` in each
+processes that meet on a pair both compute it; the later rename wins, and either entry is the
+teacher's output for that pair. ``settings.json`` in each
 folder says what it holds. Keypoints, scores and the dustbins are stored as they are; the pairs'
 block of the assignment keeps the entries of at least :data:`MIN_PROBABILITY` (LightGlue's
 double softmax leaves most of a ``[m, n]`` block below 1e-6, which would otherwise cost
