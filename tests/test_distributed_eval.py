@@ -171,6 +171,32 @@ def test_eval_trainer_kwargs_keep_ddp_only_when_asked(tmp_path):
     # train's final test keeps one device
     assert eval_trainer_kwargs(cfg)["devices"] == 1 and "strategy" not in eval_trainer_kwargs(cfg)
 
+    # each rank's final test on the GPU it trained on, not every rank's on GPU 0
+    assert eval_trainer_kwargs(cfg, device=torch.device("cuda", 3))["devices"] == [3]
+    assert eval_trainer_kwargs(cfg, device=torch.device("cpu"))["devices"] == 1
+
+
+class TeardownTrainer:
+    """Stands in for a GPU ``pl.Trainer``: its test leaves the module on the CPU (what
+    Lightning's teardown does after a GPU test) while its device is another one (``meta``
+    here, the one device besides the CPU that every machine has)."""
+
+    def __init__(self, **kwargs) -> None:
+        self.strategy = type("Strategy", (), {"root_device": torch.device("meta")})()
+
+    def test(self, module, datamodule, verbose):
+        module.cpu()
+        return [{"test/epe": 1.5}]
+
+
+def test_evaluate_benchmark_leaves_the_module_on_the_test_device(monkeypatch):
+    # the pictures drawn after the test run on module.device: that must be the test's device
+    monkeypatch.setattr(pl, "Trainer", TeardownTrainer)
+    module = tiny_module()
+    merged, _ = evaluate_benchmark(module, tiny_datamodule(), {})
+    assert merged == {"test/epe": 1.5}
+    assert module.net.scale.device.type == "meta"
+
 
 # ---------------------------------------------------------------------- two processes, slow
 @pytest.mark.slow

@@ -250,11 +250,15 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         elif cfg.get("train", True):
             log.info("testing the final weights of training")
         # the data module just trained on is tested first, not built again
-        results, datamodules = run_benchmarks(module, cfg, datamodule, eval_trainer_kwargs(cfg))
-        if not cfg.trainer.get("fast_dev_run"):
-            for name, bench_dm in datamodules.items():
-                save_prediction_picture(module, bench_dm, out_dir / "predictions" / f"{name}.png")
-        write_results(results, out_dir)
+        # every process tests, each on the device it trained on; rank 0 writes
+        test_kwargs = eval_trainer_kwargs(cfg, device=trainer.strategy.root_device)
+        results, datamodules = run_benchmarks(module, cfg, datamodule, test_kwargs)
+        if trainer.is_global_zero:
+            if not cfg.trainer.get("fast_dev_run"):
+                for name, bench_dm in datamodules.items():
+                    picture = out_dir / "predictions" / f"{name}.png"
+                    save_prediction_picture(module, bench_dm, picture)
+            write_results(results, out_dir)
         for name, r in results.items():
             log.info(
                 "%s: EPE %.3f px, bad-2 %.2f %%",

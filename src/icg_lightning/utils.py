@@ -312,6 +312,10 @@ def evaluate_benchmark(
         # the metrics count those once, so the advice does not apply here.
         warnings.filterwarnings("ignore", message="Using `DistributedSampler` with the dataloaders")
         results = trainer.test(module, datamodule=datamodule, verbose=False)
+    # Lightning's teardown leaves the module on the CPU after a GPU test: back to the test's
+    # device, so that the pictures drawn next (and the next benchmark's setup) run there.
+    # Checked on the CPU with a stub Trainer only (tests/test_distributed_eval.py).
+    module.to(trainer.strategy.root_device)
     merged: dict[str, float] = {}
     for r in results:
         merged.update({k: float(v) for k, v in r.items()})
@@ -361,7 +365,9 @@ def data_option_name() -> str:
         return "data"
 
 
-def eval_trainer_kwargs(cfg: DictConfig, distributed: bool = False) -> dict[str, Any]:
+def eval_trainer_kwargs(
+    cfg: DictConfig, distributed: bool = False, device: torch.device | None = None
+) -> dict[str, Any]:
     """Trainer arguments for testing: the run's hardware and limits.
 
     Args:
@@ -370,7 +376,11 @@ def eval_trainer_kwargs(cfg: DictConfig, distributed: bool = False) -> dict[str,
             ``use_distributed_sampler`` (``eval trainer=ddp``). The figures are those of one
             process: :class:`~icg_lightning.metrics.DisparityMetrics` counts the samples the
             distributed sampler repeats once. ``False``: one device, what ``train``'s final
-            test uses (its result files and pictures are written by every process).
+            test uses (every process tests; rank 0 writes the result files and pictures).
+        device: with ``distributed=False``, the device this process trained on
+            (``trainer.strategy.root_device``). A CUDA device with an index is tested on that
+            GPU (``devices=[index]``): ``devices=1`` would put every DDP rank's test on GPU 0.
+            ``None`` or a CPU device: ``devices=1``.
 
     Returns:
         Keyword arguments for ``lightning.pytorch.Trainer``.
@@ -380,7 +390,8 @@ def eval_trainer_kwargs(cfg: DictConfig, distributed: bool = False) -> dict[str,
         keys += ["devices", "num_nodes", "strategy", "use_distributed_sampler"]
     kwargs = {k: cfg.trainer[k] for k in keys if k in cfg.trainer}
     if not distributed:
-        kwargs["devices"] = 1
+        on_gpu = device is not None and device.type == "cuda" and device.index is not None
+        kwargs["devices"] = [device.index] if on_gpu else 1
     kwargs["default_root_dir"] = cfg.paths.output_dir
     return kwargs
 
