@@ -114,6 +114,23 @@ def test_logged_gradient_ratio_equals_separate_backward(tmp_path, data_dir, moto
         assert expected > 0
 
 
+def test_gradient_ratios_ignore_the_autocast_they_are_called_in(
+    tmp_path, data_dir, motorcycle_batch
+):
+    # training_step runs inside Lightning's autocast under bf16-mixed; a backward started there
+    # would run the products of the float32 regions (heads, disparity regression) in bf16
+    cfg = _arm_config(tmp_path, data_dir, ["icg=full", "teacher.max_keypoints=64"], seed=0)
+    _, module = build(cfg)
+    module.train()
+    losses, _, out = module.compute_losses(motorcycle_batch)
+    outside = module.gradient_ratios(losses, out)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        inside = module.gradient_ratios(losses, out)
+    assert set(inside) == set(outside) and len(outside) == 3
+    for name, value in outside.items():
+        assert float(inside[name]) == pytest.approx(float(value), rel=1e-6)
+
+
 def test_gradient_ratios_only_every_n_steps(tmp_path, data_dir, motorcycle_batch):
     cfg = _arm_config(tmp_path, data_dir, ["icg=intra", "teacher.max_keypoints=32"], seed=0)
     _, module = build(cfg)

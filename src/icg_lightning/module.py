@@ -228,8 +228,13 @@ class StereoLitModule(pl.LightningModule):
             return {}
         features = [out["unary_l"], out["unary_r"]]
 
+        device_type = features[0].device.type
+
         def norm(loss: Tensor) -> Tensor:
-            grads = torch.autograd.grad(loss, features, retain_graph=True, allow_unused=True)
+            # outside autocast, as Lightning's own backward runs: a backward started inside
+            # the training step's autocast could run the float32 regions' products in bf16
+            with torch.autocast(device_type, enabled=False):
+                grads = torch.autograd.grad(loss, features, retain_graph=True, allow_unused=True)
             squares = [g.float().pow(2).sum() for g in grads if g is not None]
             return torch.stack(squares).sum().sqrt() if squares else loss.new_zeros(())
 
