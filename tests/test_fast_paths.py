@@ -125,10 +125,15 @@ def test_compile_aot_eager_matches_eager_and_keeps_the_state_dict(crops):
     assert list(net.state_dict()) == keys  # no _orig_mod. prefix: checkpoints stay loadable
     compiled = _predict(net, crops)
     assert float((compiled - plain).abs().max()) < 1e-3  # measured 3.5e-4
-    # training mode goes through the compiled features/decode too, backward included
-    loss = StereoLitModule(net).train().compute_losses(crops)[0]["total"]
-    loss.backward()
-    assert torch.isfinite(loss) and next(net.parameters()).grad is not None
+    # training mode goes through the compiled features/decode too, backward included, after
+    # the gradient ratios' pattern: a grad on the unary features that keeps the graph (AOT
+    # autograd's donated buffers refuse retain_graph in some torch versions)
+    losses, _, out = StereoLitModule(net).train().compute_losses(crops)
+    features = [out["unary_l"], out["unary_r"]]
+    grads = torch.autograd.grad(losses["disp"], features, retain_graph=True)
+    assert all(bool(torch.isfinite(g).all()) and float(g.abs().sum()) > 0 for g in grads)
+    losses["total"].backward()
+    assert torch.isfinite(losses["total"]) and next(net.parameters()).grad is not None
 
 
 @pytest.mark.slow

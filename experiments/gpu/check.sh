@@ -13,6 +13,10 @@
 #   4. Lightning end to end on the GPU: fast_dev_run of GwcNet-gc in bf16, icg=none and icg=full;
 #   5. the teacher's own paths (ALIKED step by step, LightGlue packed) against kornia's on the
 #      device, and both timed (experiments/gpu/teacher_check.py).
+#   6. last, as the lease allows: a compiled training step (fast.compile=true, icg=full, bf16):
+#      its first step takes the gradient ratios' autograd.grad(retain_graph=True) through the
+#      inductor-compiled network before Lightning's backward (fine on the CPU with torch 2.13;
+#      some torch versions' donated buffers refuse it).
 # Everything lands in $OUT (at most 8 files come back): versions.txt, fast_check.md/.json,
 # bench.md, speed_fp32.json, speed_bf16.json, teacher_check.md and log.txt.
 # On this machine: DEVICE=cpu MODELS=gwcnet_cpu SKIP_INSTALL=1 bash experiments/gpu/check.sh
@@ -82,4 +86,9 @@ if [ "$DEVICE" = cuda ]; then TSIZE="256 512"; else TSIZE="64 128"; fi
 # shellcheck disable=SC2086 # $TSIZE holds two numbers
 timeout 90 "$PYTHON" experiments/gpu/teacher_check.py --device "$DEVICE" --size $TSIZE \
   --out "$OUT/teacher_check.md"
+echo "== 6. a compiled training step on the device (gradient ratios at step 0)"
+# shellcheck disable=SC2086 # $TRAINER and $DATA hold several overrides
+timeout 150 "$PYTHON" -m icg_lightning.train debug=fdr $TRAINER trainer.precision=bf16-mixed \
+  model="$FIRST" icg=full fast.compile=true data.prepare.num_train=4 data.prepare.num_test=2 $DATA \
+  data.batch_size=2 paths.data_dir="$RUNS/data" hydra.run.dir="$RUNS/train_compiled" 2>&1 | tail -5
 echo "== done"
