@@ -86,7 +86,10 @@ class LightGlueTeacher(Teacher):
     """A detector (set by the subclass) followed by LightGlue, the pairs of a batch together.
 
     ``matcher_precision`` (an argument of every LightGlue teacher): ``"32-true"`` (default) is
-    LightGlue's float32 result. ``"bf16-mixed"`` runs its 9 transformer layers under bfloat16
+    LightGlue's float32 result on the CPU. On a CUDA device it is LightGlue's own CUDA result:
+    kornia's ``Attention`` (``flash`` on, as in cvg's LightGlue) takes q, k and v to float16 for
+    ``scaled_dot_product_attention``, so a cache filled on a GPU differs from one filled on the
+    CPU by that rounding (not measured: no GPU has run it). ``"bf16-mixed"`` runs its 9 transformer layers under bfloat16
     autocast (``packed_log_assignments(layers_bf16=True)``); the detector, the keypoints, the
     interest maps and the assignment head stay float32. That is another teacher, not a faster
     path to the same one. On the bench's batch (2 CPU threads, a CPU with AMX) the teacher took
