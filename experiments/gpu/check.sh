@@ -77,7 +77,8 @@ done
 echo "== 4. Lightning on the device: fast_dev_run, bf16, icg=none and icg=full"
 for icg in none full; do
   # shellcheck disable=SC2086 # $TRAINER and $DATA hold several overrides
-  timeout 120 "$PYTHON" -m icg_lightning.train debug=fdr $TRAINER trainer.precision=bf16-mixed \
+  # -k: Lightning catches SIGTERM and goes on to the next hook; KILL 10 s later
+  timeout -k 10 120 "$PYTHON" -m icg_lightning.train debug=fdr $TRAINER trainer.precision=bf16-mixed \
     model="$FIRST" icg=$icg data.prepare.num_train=4 data.prepare.num_test=2 $DATA \
     data.batch_size=2 paths.data_dir="$RUNS/data" hydra.run.dir="$RUNS/train_$icg" 2>&1 | tail -5
 done
@@ -87,8 +88,12 @@ if [ "$DEVICE" = cuda ]; then TSIZE="256 512"; else TSIZE="64 128"; fi
 timeout 90 "$PYTHON" experiments/gpu/teacher_check.py --device "$DEVICE" --size $TSIZE \
   --out "$OUT/teacher_check.md"
 echo "== 6. a compiled training step on the device (gradient ratios at step 0)"
-# shellcheck disable=SC2086 # $TRAINER and $DATA hold several overrides
-timeout 150 "$PYTHON" -m icg_lightning.train debug=fdr $TRAINER trainer.precision=bf16-mixed \
-  model="$FIRST" icg=full fast.compile=true data.prepare.num_train=4 data.prepare.num_test=2 $DATA \
-  data.batch_size=2 paths.data_dir="$RUNS/data" hydra.run.dir="$RUNS/train_compiled" 2>&1 | tail -5
+if [ "$DEVICE" = cuda ]; then
+  # shellcheck disable=SC2086 # $TRAINER and $DATA hold several overrides
+  timeout -k 10 150 "$PYTHON" -m icg_lightning.train debug=fdr $TRAINER trainer.precision=bf16-mixed \
+    model="$FIRST" icg=full fast.compile=true data.prepare.num_train=4 data.prepare.num_test=2 $DATA \
+    data.batch_size=2 paths.data_dir="$RUNS/data" hydra.run.dir="$RUNS/train_compiled" 2>&1 | tail -5
+else
+  echo "skipped on the CPU: inductor compiles for minutes here (a dry run took 4 min 46 s)"
+fi
 echo "== done"
