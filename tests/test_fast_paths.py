@@ -126,8 +126,8 @@ def test_compile_aot_eager_matches_eager_and_keeps_the_state_dict(crops):
     compiled = _predict(net, crops)
     assert float((compiled - plain).abs().max()) < 1e-3  # measured 3.5e-4
     # training mode goes through the compiled features/decode too, backward included, after
-    # the gradient ratios' pattern: a grad on the unary features that keeps the graph (AOT
-    # autograd's donated buffers refuse retain_graph in some torch versions)
+    # the gradient ratios' pattern: a grad on the unary features that keeps the graph (with AOT
+    # autograd's donated buffers on, this failed after test_fast_check's compilations)
     losses, _, out = StereoLitModule(net).train().compute_losses(crops)
     features = [out["unary_l"], out["unary_r"]]
     grads = torch.autograd.grad(losses["disp"], features, retain_graph=True)

@@ -15,8 +15,8 @@
 #      device, and both timed (experiments/gpu/teacher_check.py).
 #   6. last, as the lease allows: a compiled training step (fast.compile=true, icg=full, bf16):
 #      its first step takes the gradient ratios' autograd.grad(retain_graph=True) through the
-#      inductor-compiled network before Lightning's backward (fine on the CPU with torch 2.13;
-#      some torch versions' donated buffers refuse it).
+#      inductor-compiled network before Lightning's backward (compile_network turns AOT
+#      autograd's donated buffers off, which refused it on the CPU).
 # Everything lands in $OUT (at most 8 files come back): versions.txt, fast_check.md/.json,
 # bench.md, speed_fp32.json, speed_bf16.json, teacher_check.md and log.txt.
 # On this machine: DEVICE=cpu MODELS=gwcnet_cpu SKIP_INSTALL=1 bash experiments/gpu/check.sh

@@ -22,6 +22,7 @@ from typing import Any
 import hydra
 import lightning.pytorch as pl
 import torch
+import torch._functorch.config  # compile_network turns off donated buffers
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
@@ -82,9 +83,17 @@ def compile_network(net: nn.Module, **options: Any) -> nn.Module:
     ``tests/test_fast_paths.py``): inductor's Triton code for a GPU has never run in this
     project, for lack of a GPU; ``python -m icg_lightning.fast_check device=cuda`` compares it
     with the eager network and times its first and second call.
+
+    AOT autograd's donated buffers are turned off (``torch._functorch.config.donated_buffer``,
+    process-wide): a compiled backward that donates its saved buffers refuses
+    ``retain_graph=True``, and the module's gradient ratios take ``torch.autograd.grad`` with
+    the graph kept before Lightning's backward. With them on, the aot_eager training test
+    failed ("compiled with non-empty donated buffers") when run after ``test_fast_check``'s
+    compilations, and passed alone. The cost is memory the backward could have reused.
     """
     if getattr(net, "compiled_methods", False):
         return net
+    torch._functorch.config.donated_buffer = False
     net.features = torch.compile(net.features, **options)
     net.decode = torch.compile(net.decode, **options)
     net.compiled_methods = True
