@@ -120,6 +120,7 @@ def test_compile_aot_eager_matches_eager_and_keeps_the_state_dict(crops):
     plain = _predict(net, crops)
     keys = list(net.state_dict())
     compile_network(net, backend="aot_eager")
+    assert not torch._functorch.config.donated_buffer  # they refuse the retain_graph below
     compiled_features = net.features
     assert compile_network(net) is net and net.features is compiled_features  # idempotent
     assert list(net.state_dict()) == keys  # no _orig_mod. prefix: checkpoints stay loadable
