@@ -174,3 +174,32 @@ def test_predict_writes_the_bare_network_disparity(trained_run, tmp_path):
 
     kitti, _ = read_kitti_disparity(out_dir / "im0_kitti.png")
     np.testing.assert_allclose(kitti, np.round(np.clip(disp, 0, None) * 256) / 256, atol=1 / 256)
+
+
+@pytest.mark.slow
+def test_two_process_training_with_icg_tests_on_every_rank_and_writes_once(tmp_path, data_dir):
+    # `train trainer=ddp` on 2 gloo processes, ICG on: 3 steps (DDP would stop at the second
+    # on a parameter without a gradient), the final test on each rank, one set of files
+    args = [f"paths.root_dir={tmp_path}", f"paths.data_dir={data_dir}", *TINY_SYNTHETIC]
+    args += ["trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2"]
+    args += ["trainer.precision=32-true", "trainer.sync_batchnorm=false"]
+    # 6 training pairs on 2 ranks of batch 2: one step an epoch
+    args += ["trainer.max_steps=3", "trainer.max_epochs=3", "trainer.limit_val_batches=1"]
+    args += ["teacher.max_keypoints=32", "test_benchmarks=[motorcycle]", "logger=csv"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "icg_lightning.train", *args],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    log = proc.stdout + proc.stderr
+    assert proc.returncode == 0, log[-3000:]
+    assert "Starting with 2 processes" in log
+    # each rank tested both benchmarks; rank 0 alone drew the pictures
+    assert log.count("motorcycle: EPE") == 2
+    assert log.count("disparity picture:") == 2  # one per benchmark, not one per rank
+    (results,) = tmp_path.glob("logs/train/runs/*/results.json")
+    assert set(json.loads(results.read_text())) == {"synthetic", "motorcycle"}
+    steps = list(csv.DictReader((results.parent / "csv" / "metrics.csv").open()))
+    assert max(int(r["step"]) for r in steps if r.get("step")) >= 2
