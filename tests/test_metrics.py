@@ -65,6 +65,13 @@ def test_image_without_valid_pixels_is_skipped_and_nan_when_alone():
     valid[0] = True
     assert disparity_metrics(pred, gt, valid)["epe"].item() == pytest.approx(2.0)
     assert math.isnan(disparity_metrics(pred, gt, torch.zeros_like(valid))["epe"].item())
+    # pooled too, as the accumulating metric has it (the functional form gave 0 before)
+    for reduction in ("pooled", "outliers_pooled"):
+        empty = disparity_metrics(pred, gt, torch.zeros_like(valid), reduction=reduction)
+        assert all(math.isnan(v.item()) for v in empty.values())
+        metric = DisparityMetrics(reduction=reduction)
+        metric.update(pred, gt, torch.zeros_like(valid))
+        assert all(math.isnan(v.item()) for v in metric.compute().values())
 
 
 def test_torchmetric_matches_functional_over_batches():

@@ -92,7 +92,7 @@ def _finish(sums: dict[str, Tensor], counts: Tensor, reduction: str) -> dict[str
     for name, s in sums.items():
         scale = 1.0 if name == "epe" else 100.0
         if _pooled(name, reduction):
-            value = s.sum() / counts.sum().clamp(min=1)
+            value = s.sum() / counts.sum()  # 0 / 0: NaN, nothing evaluable
         else:
             keep = counts > 0
             value = (s[keep] / counts[keep]).mean() if keep.any() else s.new_tensor(float("nan"))
@@ -214,13 +214,6 @@ class DisparityMetrics(Metric):
             nan = torch.tensor(float("nan"), device=self.device)
             return {name: nan.clone() for name in METRIC_NAMES}
         sums, pixels = self._rows()
-        evaluated = pixels > 0  # images without an evaluable pixel are skipped
-        out = {}
-        for name in METRIC_NAMES:
-            scale = 1.0 if name == "epe" else 100.0
-            if _pooled(name, self.reduction):
-                value = sums[name].sum() / pixels.sum()
-            else:
-                value = (sums[name][evaluated] / pixels[evaluated]).sum() / evaluated.sum()
-            out[name] = (value * scale).float()
-        return out
+        return {
+            name: value.float() for name, value in _finish(sums, pixels, self.reduction).items()
+        }

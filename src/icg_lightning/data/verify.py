@@ -166,19 +166,11 @@ def should_verify(verify: bool | str, num_files: int) -> bool:
 def dataset_files(dataset: Dataset) -> list[dict[str, Path]] | None:
     """The files of every sample: ``[files(0), files(1), ...]``; None if the dataset has none.
 
-    ``ConcatDataset`` and ``Subset`` are unpacked (their parts must all list their files).
+    ``ConcatDataset`` and ``Subset`` are looked through (:func:`sample_files`); their parts
+    must all list their files.
     """
-    if isinstance(dataset, ConcatDataset):
-        parts = [dataset_files(part) for part in dataset.datasets]
-        if any(part is None for part in parts):
-            return None
-        return [files for part in parts for files in part]
-    if isinstance(dataset, Subset):
-        inner = dataset_files(dataset.dataset)
-        return None if inner is None else [inner[i] for i in dataset.indices]
-    if not callable(getattr(dataset, "files", None)):
-        return None
-    return [sample_files(dataset, i) for i in range(len(dataset))]
+    files = [sample_files(dataset, i) for i in range(len(dataset))]
+    return None if any(f is None for f in files) else files
 
 
 def sample_files(dataset: Dataset, index: int) -> dict[str, Path] | None:

@@ -89,9 +89,9 @@ class LightGlueTeacher(Teacher):
     LightGlue's float32 result on the CPU. On a CUDA device it is LightGlue's own CUDA result:
     kornia's ``Attention`` (``flash`` on, as in cvg's LightGlue) takes q, k and v to float16 for
     ``scaled_dot_product_attention``, so a cache filled on a GPU differs from one filled on the
-    CPU by that rounding (not measured: no GPU has run it). ``"bf16-mixed"`` runs its 9 transformer layers under bfloat16
-    autocast (``packed_log_assignments(layers_bf16=True)``); the detector, the keypoints, the
-    interest maps and the assignment head stay float32. That is another teacher, not a faster
+    CPU by that rounding (not measured: no GPU has run it). ``"bf16-mixed"`` runs its 9
+    transformer layers under bfloat16 autocast (``packed_log_assignments(layers_bf16=True)``);
+    the detector, the keypoints, the interest maps and the assignment head stay float32. That is another teacher, not a faster
     path to the same one. On the bench's batch (2 CPU threads, a CPU with AMX) the teacher took
     0.176 s in the training step against 0.204-0.206 s in float32 (0.206 against 0.247-0.251 s
     before the packed layers' rewrites of ``lightglue_packed``); on the cache test's two
