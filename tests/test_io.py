@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from skimage import data as skdata
 
 from icg_lightning.data.io import (
     DataFileError,
@@ -245,6 +246,51 @@ def test_pfm_disparity_check_bounds(tmp_path):
     assert read_pfm(path).shape == (1, 2)  # no limit asked: any float goes
     with pytest.raises(ValueError, match="max_disparity must be >= 0, 'width' or None"):
         read_pfm(path, max_disparity="height")
+
+
+def test_pfm_allowed_outside_keeps_a_few_values_and_still_refuses_a_wrong_byte_order(tmp_path):
+    path = tmp_path / "a.pfm"
+    # 2 of 8 values out of [-1, 9]: a FlyingThings3D-like frame (a pixel near 10^3, one below 0)
+    few = np.array([[1.0, 2.0, 3.0, -3.0, 1000.0, 4.0, 5.0, 6.0]], np.float32)
+    write_pfm(path, few)
+    np.testing.assert_array_equal(read_pfm(path, max_disparity="width", allowed_outside=0.5), few)
+    with pytest.raises(StereoFileError, match=r"2 of 8 finite values \(e\.g\. -3\) .* 1e-10: "):
+        read_pfm(path, max_disparity="width")  # the default refuses any
+    with pytest.raises(
+        StereoFileError, match=r"\(25 % of the non-zero ones; at most 20 % may be\)"
+    ):
+        read_pfm(path, max_disparity="width", allowed_outside=0.2)
+    # zeros read the same in either byte order: the share is of the non-zero values
+    zeros = np.array([[0.0] * 6 + [-3.0, 1000.0, 1.0, 2.0]], np.float32)
+    write_pfm(path, zeros)
+    np.testing.assert_array_equal(read_pfm(path, max_disparity=12, allowed_outside=0.5), zeros)
+    with pytest.raises(StereoFileError, match=r"\(50 % of the non-zero ones; at most 40 %"):
+        read_pfm(path, max_disparity=12, allowed_outside=0.4)
+    with pytest.raises(ValueError, match=r"allowed_outside must be in \[0, 1\), got 1.0"):
+        read_pfm(path, max_disparity=12, allowed_outside=1.0)
+
+
+def test_pfm_allowed_outside_refuses_the_motorcycle_ground_truth_in_the_wrong_byte_order(tmp_path):
+    """The docstring's 85 %: a real map read the other way fails on most of its values."""
+    disp = skdata.stereo_motorcycle()[2].astype(np.float32)
+    payload = np.flipud(disp).astype("<f4").tobytes()
+    height, width = disp.shape
+    path = tmp_path / "m.pfm"
+    path.write_bytes(b"Pf\n" + f"{width} {height}\n".encode() + b"1.0\n" + payload)
+    with pytest.raises(StereoFileError, match="says big-endian, but read as little-endian every"):
+        read_pfm(path, max_disparity="width", allowed_outside=0.5)
+    # with a few real outliers as well, the swapped reading is not clean: the share refuses it
+    spoiled = disp.copy()
+    spoiled[0, :10] = 5000.0
+    payload = np.flipud(spoiled).astype("<f4").tobytes()
+    path.write_bytes(b"Pf\n" + f"{width} {height}\n".encode() + b"1.0\n" + payload)
+    with pytest.raises(StereoFileError, match=r"\((8[4-7]\.\d*) % of the non-zero ones") as info:
+        read_pfm(path, max_disparity="width", allowed_outside=0.5)
+    assert "the byte order may be wrong" in str(info.value)
+    # read in its own byte order, the spoiled map passes with its 10 outliers kept
+    write_pfm(path, spoiled)
+    out = read_pfm(path, max_disparity="width", allowed_outside=0.5)
+    np.testing.assert_array_equal(out, spoiled)
 
 
 def test_kitti_png_three_channel_16_bit_is_refused(tmp_path):

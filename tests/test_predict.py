@@ -16,13 +16,21 @@ from omegaconf import OmegaConf
 
 from helpers import compose_config
 from icg_lightning.checkpoints import CheckpointError, build_network, load_checkpoint
-from icg_lightning.data.io import read_image, read_kitti_disparity, read_pfm, write_image, write_pfm
+from icg_lightning.data.io import (
+    StereoFileError,
+    read_image,
+    read_kitti_disparity,
+    read_pfm,
+    write_image,
+    write_pfm,
+)
 from icg_lightning.metrics import disparity_metrics
 from icg_lightning.module import StereoLitModule
 from icg_lightning.predict import (
     PredictionFailed,
     _with_max_disp,
     predict,
+    read_ground_truth,
     unique_names,
 )
 from icg_lightning.viz import disparity_image, error_image
@@ -194,6 +202,19 @@ def test_pairs_file(tmp_path, ckpt):
     pairs.write_text("a.png b.png c.png d.png\n")
     with pytest.raises(ValueError, match=r"pairs.txt:1: expected 'left right \[gt\]', got 4"):
         run(tmp_path, ckpt, f"pairs={pairs}")
+
+
+def test_ground_truth_pfm_with_a_few_values_out_of_range_is_read(tmp_path):
+    # as SceneFlow's frames hold them: a negative value is not valid, a large one is kept
+    gt = np.full((4, 8), 3.0, np.float32)
+    gt[0, 0], gt[1, 1], gt[2, 2] = -3.0, 1000.0, np.inf
+    write_pfm(tmp_path / "gt.pfm", gt)
+    disp, valid = read_ground_truth(tmp_path / "gt.pfm")
+    assert valid.sum() == 30 and not valid[0, 0] and valid[1, 1] and not valid[2, 2]
+    assert disp[0, 0] == 0 and disp[1, 1] == 1000 and disp[2, 2] == 0
+    write_pfm(tmp_path / "gt.pfm", np.full((4, 8), -3.0, np.float32))
+    with pytest.raises(StereoFileError, match=r"32 of 32 finite values .*\(100 % of the non-zero"):
+        read_ground_truth(tmp_path / "gt.pfm")
 
 
 def test_unique_names():

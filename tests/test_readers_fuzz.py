@@ -172,7 +172,7 @@ def test_pfm_mutations_are_read_exactly_or_refused(tmp_path):
     bases = [_pfm_base(rng, b"Pf", True), _pfm_base(rng, b"Pf", False)]
     bases.append(_pfm_base(rng, b"PF", True))
     outcomes = Counter()
-    read = lambda p: read_pfm(p, max_disparity="width")  # noqa: E731 - as SceneFlow reads
+    read = lambda p: read_pfm(p, max_disparity="width")  # noqa: E731 - the strict check
     for i in range(N_MUTATIONS):
         header, payload, arr, endian = bases[i % len(bases)]
         kind, data, allowed = _pfm_mutation(rng, header, payload, arr, endian)

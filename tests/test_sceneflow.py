@@ -81,6 +81,24 @@ def test_invalid_disparity_becomes_zero(tmp_path):
     assert torch.isfinite(sample["disp"]).all()
 
 
+def test_a_few_disparities_out_of_range_are_masked_not_refused(tmp_path):
+    # FlyingThings3D ships frames with a few pixels near 10^3 or below 0 (PSMNet issue 45):
+    # they fall out of valid, as in the official code, and the frame is read.
+    write_pair(tmp_path, "FlyingThings3D", "TEST/A/0000", "0006")
+    disp = np.full((H, W), 2.0, np.float32)
+    disp[0, 1], disp[1, 2] = 1000.0, -3.0
+    path = tmp_path / "FlyingThings3D/disparity/TEST/A/0000/left/0006.pfm"
+    write_pfm(path, disp)
+    sample = SceneFlowDataset(tmp_path, split="test", max_disp_valid=192)[0]
+    assert sample["valid"].sum().item() == H * W - 2
+    assert not sample["valid"][0, 0, 1] and not sample["valid"][0, 1, 2]
+    assert sample["disp"][0, 0, 1] == 0 and sample["disp"][0, 1, 2] == 0
+    # most of the frame out of range is not a disparity map of this image: refused
+    write_pfm(path, np.full((H, W), 1000.0, np.float32))
+    with pytest.raises(StereoFileError, match=r"implausible disparities .*0006.pfm"):
+        SceneFlowDataset(tmp_path, split="test")[0]
+
+
 def test_missing_subsets_are_skipped_with_a_log(tmp_path, caplog):
     write_pair(tmp_path, "Monkaa", "a_x2", "0000")
     with caplog.at_level(logging.INFO):

@@ -97,6 +97,7 @@ from icg_lightning.data.io import (
     write_pfm,
 )
 from icg_lightning.data.kitti import KittiDataset
+from icg_lightning.data.sceneflow import ALLOWED_OUTSIDE as SCENEFLOW_ALLOWED_OUTSIDE
 from icg_lightning.metrics import disparity_metrics
 from icg_lightning.module import StereoLitModule
 from icg_lightning.padding import unpad
@@ -365,7 +366,9 @@ def read_ground_truth(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
     Returns:
         ``(disp, valid)``: float32 ``[H,W]`` (0 where unknown) and bool ``[H,W]`` (finite and
-        > 0; a PFM's ``inf`` is Middlebury's "unknown").
+        > 0; a PFM's ``inf`` is Middlebury's "unknown"). A PFM may hold a few values above
+        its width + 1 px or below -1 px, as SceneFlow's frames do (``ALLOWED_OUTSIDE`` in
+        ``data/sceneflow.py``): the negative ones are not valid, the large ones are.
 
     Raises:
         StereoFileError: missing, unreadable, or neither PFM nor PNG.
@@ -373,8 +376,9 @@ def read_ground_truth(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".pfm":
-        # The disparity check catches a PFM read with the wrong byte order.
-        disp = read_pfm(path, max_disparity="width")
+        # The disparity check catches a PFM read with the wrong byte order; a few values out
+        # of range are allowed, as SceneFlow's reader allows them.
+        disp = read_pfm(path, max_disparity="width", allowed_outside=SCENEFLOW_ALLOWED_OUTSIDE)
         if disp.ndim != 2:
             raise StereoFileError.about(path, "ground truth PFM has 3 channels, expected 1")
         valid = np.isfinite(disp) & (disp > 0)

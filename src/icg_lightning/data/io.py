@@ -199,16 +199,29 @@ def _float32_value(one: np.ndarray) -> float:
 
 
 def _check_disparities(
-    raw: bytes, values: np.ndarray, limit: float, tolerance: float, endian: str, path: Path
+    raw: bytes,
+    values: np.ndarray,
+    limit: float,
+    tolerance: float,
+    allowed_outside: float,
+    endian: str,
+    path: Path,
 ) -> None:
-    """Raise unless every finite value can be a disparity; say whether the byte order is wrong."""
+    """Raise unless the finite values can be disparities (:func:`read_pfm`'s check); say whether
+    the byte order is wrong."""
     bad = _implausible_disparities(values, limit, tolerance)
     if not bad.any():
         return
     other = ">" if endian == "<" else "<"
     name = {"<": "little-endian", ">": "big-endian"}
     swapped = np.frombuffer(raw, dtype=other + "f4")
-    if not _implausible_disparities(swapped, limit, tolerance).any():
+    swapped_plausible = not _implausible_disparities(swapped, limit, tolerance).any()
+    # Zeros read the same in either byte order, so the share is of the non-zero values.
+    nonzero = int((np.isfinite(values) & (values != 0)).sum())
+    share = int(bad.sum()) / max(nonzero, 1)
+    if share <= allowed_outside and not swapped_plausible:
+        return
+    if swapped_plausible:
         hint = (
             f"the scale line says {name[endian]}, but read as {name[other]} every value is a "
             f"plausible disparity: the scale's sign is wrong (-1.0 little-endian, 1.0 "
@@ -221,11 +234,16 @@ def _check_disparities(
         )
     finite = int(np.isfinite(values).sum())
     low, high = 0.0 - tolerance, limit + tolerance  # 0.0 - 0 prints as 0, not -0
+    allowed = (
+        f" ({100 * share:.3g} % of the non-zero ones; at most {100 * allowed_outside:g} % may be)"
+        if allowed_outside > 0
+        else ""
+    )
     raise StereoFileError.about(
         path,
         f"implausible disparities in PFM: {int(bad.sum())} of {finite} finite values (e.g. "
         f"{_float32_value(values[bad][:1]):.4g}) are outside [{low:g}, {high:g}] px or non-zero below "
-        f"{_MIN_NONZERO_DISPARITY:g}",
+        f"{_MIN_NONZERO_DISPARITY:g}{allowed}",
         hint,
     )
 
@@ -244,6 +262,7 @@ def read_pfm(
     *,
     max_disparity: float | str | None = None,
     tolerance: float = DISPARITY_TOLERANCE,
+    allowed_outside: float = 0.0,
 ) -> np.ndarray:
     """Read a PFM file (``PF`` colour or ``Pf`` grayscale, either byte order).
 
@@ -260,6 +279,13 @@ def read_pfm(
             limit (a disparity no larger than the image); ``inf`` and ``nan`` ("unknown") are
             always allowed.
         tolerance: slack of that check in pixels.
+        allowed_outside: the share of the finite non-zero values that may fail that check;
+            they are returned as they are, for the caller's valid mask to drop. 0 (the
+            default) refuses a file with any. A file read with the wrong byte order fails on
+            about 85 % of its non-zero values (measured: the Motorcycle ground truth and the
+            synthetic set's maps, 85-86 %; maps of whole or 1/16 pixels 99.5-99.97 %), so a
+            share of 0.5 still refuses it; a file whose swapped reading passes the check
+            entirely is refused whatever the share.
 
     Returns:
         float32 ``HxW`` (``Pf``) or ``HxWx3`` (``PF``), top row first. ``inf`` values
@@ -276,7 +302,9 @@ def read_pfm(
     values = np.frombuffer(raw, dtype=endian + "f4")
     if max_disparity is not None:
         limit = _disparity_limit(max_disparity, width)
-        _check_disparities(raw, values, limit, tolerance, endian, path)
+        if not 0.0 <= allowed_outside < 1.0:
+            raise ValueError(f"allowed_outside must be in [0, 1), got {allowed_outside!r}")
+        _check_disparities(raw, values, limit, tolerance, allowed_outside, endian, path)
     shape = (height, width, 3) if channels == 3 else (height, width)
     # PFM stores the bottom row first.
     return np.ascontiguousarray(np.flipud(values.reshape(shape))).astype(np.float32)

@@ -40,6 +40,13 @@ SUBSET_PATTERNS: dict[str, dict[str, str | None]] = {
     "Driving": {"train": "*/*/*/left/*.png", "test": None},
 }
 DEFAULT_SUBSETS = {"train": ("FlyingThings3D", "Monkaa", "Driving"), "test": ("FlyingThings3D",)}
+#: Share of a frame's non-zero disparities that may lie outside ``[-1, width + 1]``
+#: (:func:`~icg_lightning.data.io.read_pfm`'s ``allowed_outside``). FlyingThings3D ships frames
+#: with a few pixels of disparity near 10^3 or below 0 (reported in PSMNet's issue 45, test set
+#: included); the official code masks them (``0 < d < 192``) and so does ``valid`` here, so such
+#: a frame is read, not refused. A wrong byte order fails on about 85 % of the values and is
+#: still refused.
+ALLOWED_OUTSIDE = 0.5
 
 
 def occlusion_from_disparities(disp_left: np.ndarray, disp_right: np.ndarray) -> np.ndarray:
@@ -214,7 +221,8 @@ class SceneFlowDataset(Dataset):
 
     @staticmethod
     def _read_disp(path: Path) -> np.ndarray:
-        # No disparity exceeds the image width: values that do, or that are negative, mean a
-        # wrong byte order or a file that is not a disparity map (read_pfm names it).
-        disp = read_pfm(path, max_disparity="width")
+        # A map of which most values exceed the image width, are negative or tiny means a wrong
+        # byte order or a file that is not a disparity map (read_pfm names it); a few such
+        # pixels are the dataset's own (ALLOWED_OUTSIDE) and fall out of ``valid``.
+        disp = read_pfm(path, max_disparity="width", allowed_outside=ALLOWED_OUTSIDE)
         return disp[..., 0] if disp.ndim == 3 else disp  # a few writers store PF with d in R
