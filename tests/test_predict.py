@@ -22,6 +22,7 @@ from icg_lightning.data.io import (
     read_kitti_disparity,
     read_pfm,
     write_image,
+    write_kitti_disparity,
     write_pfm,
 )
 from icg_lightning.metrics import disparity_metrics
@@ -29,6 +30,7 @@ from icg_lightning.module import StereoLitModule
 from icg_lightning.predict import (
     PredictionFailed,
     _with_max_disp,
+    collect_pairs,
     predict,
     read_ground_truth,
     unique_names,
@@ -215,6 +217,28 @@ def test_ground_truth_pfm_with_a_few_values_out_of_range_is_read(tmp_path):
     write_pfm(tmp_path / "gt.pfm", np.full((4, 8), -3.0, np.float32))
     with pytest.raises(StereoFileError, match=r"32 of 32 finite values .*\(100 % of the non-zero"):
         read_ground_truth(tmp_path / "gt.pfm")
+
+
+def test_gt_folder_without_every_left_image_names_the_kitti_way_out(tmp_path):
+    # KITTI 2015's layout: image_2 / image_3 hold _10 and _11 frames, disp_occ_0 only _10
+    for view in ("image_2", "image_3"):
+        for name in ("000000_10", "000000_11", "000001_10", "000001_11"):
+            write_image(tmp_path / view / f"{name}.png", np.zeros((4, 8, 3), np.float32))
+    for name in ("000000_10", "000001_10"):
+        write_kitti_disparity(tmp_path / "disp_occ_0" / f"{name}.png", np.ones((4, 8), np.float32))
+    with pytest.raises(
+        ValueError,
+        match=r"2 of 4 left images have no .*000000_11.pfm; pass only "
+        r"the pairs that have ground truth.*left='.../image_2/\*_10.png'",
+    ):
+        collect_pairs(tmp_path / "image_2", tmp_path / "image_3", tmp_path / "disp_occ_0")
+    pairs = collect_pairs(
+        f"{tmp_path}/image_2/*_10.png", f"{tmp_path}/image_3/*_10.png", tmp_path / "disp_occ_0"
+    )
+    assert [(p.left.name, p.right.parent.name, p.gt.name) for p in pairs] == [
+        ("000000_10.png", "image_3", "000000_10.png"),
+        ("000001_10.png", "image_3", "000001_10.png"),
+    ]
 
 
 def test_unique_names():

@@ -229,7 +229,9 @@ def _ground_truth_in_folder(folder: Path, lefts: Sequence[Path]) -> list[Path]:
         raise ValueError(
             f"gt={folder} is a folder, matched by the left image's stem, but {len(missing)} of "
             f"{len(lefts)} left images have no {'/'.join(_GT_SUFFIXES)} there, e.g. "
-            f"{folder / (missing[0].stem + _GT_SUFFIXES[0])}"
+            f"{folder / (missing[0].stem + _GT_SUFFIXES[0])}; pass only the pairs that have "
+            f"ground truth, e.g. by globs (KITTI's image_2 also holds the _11 frames, which "
+            f"have none: left='.../image_2/*_10.png' right='.../image_3/*_10.png')"
         )
     return found
 
