@@ -235,6 +235,8 @@ def test_slurm_launcher_composes(tmp_path):
     cfg = compose_config("train", overrides, tmp_path, return_hydra_config=True)
     assert "submitit" in cfg.hydra.launcher._target_
     assert cfg.hydra.launcher.tasks_per_node == cfg.trainer.devices == 4
+    # a job at its time limit is requeued (and resumes from its last.ckpt), not dropped
+    assert cfg.hydra.launcher.max_num_timeout == 3
 
 
 def test_module_wires_net_teacher_and_heads(tmp_path):

@@ -21,6 +21,17 @@ from icg_lightning.study import keep_earlier_sitting, sitting_logs, summarise_tr
 REPO = Path(__file__).resolve().parents[1]
 
 
+# By epochs, validated after each, with GwcNet's epoch-wise MultiStepLR halving after epochs
+# 2 and 3: what the experiments run (a lost or repeated scheduler step shows in the final LR).
+BY_EPOCHS = (
+    "trainer.max_steps=-1",
+    "trainer.max_epochs=4",
+    "trainer.limit_val_batches=1",
+    "optim=gwcnet",
+    "optim.scheduler.milestones=[2,3]",
+)
+
+
 def _command(run_dir: Path, data_dir: Path, *extra: str, every: int = 4) -> list[str]:
     overrides = [
         *TINY_SYNTHETIC,
@@ -70,9 +81,24 @@ def _final_state(run_dir: Path) -> dict:
     }
 
 
+def _validations(logs: list[Path]) -> dict[int, float]:
+    """``val/epe`` by step, over a run's sittings' CSV logs."""
+    rows = {}
+    for log in logs:
+        with log.open() as f:
+            rows.update(
+                {int(r["step"]): float(r["val/epe"]) for r in csv.DictReader(f) if r.get("val/epe")}
+            )
+    return rows
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("every", [4, 3], ids=["mid-epoch", "epoch-boundary"])
-def test_sigkill_then_resume_matches_the_uninterrupted_run(tmp_path, data_dir, every):
+@pytest.mark.parametrize(
+    "every, by_epochs",
+    [(4, False), (3, False), (3, True)],
+    ids=["mid-epoch", "epoch-boundary", "epoch-boundary-by-epochs"],
+)
+def test_sigkill_then_resume_matches_the_uninterrupted_run(tmp_path, data_dir, every, by_epochs):
     """Killed after a checkpoint mid-epoch (every 4 steps, epochs of 3), or after one written at
     the end of an epoch (every 3: the study's case, 100-step epochs and checkpoints).
 
@@ -81,13 +107,19 @@ def test_sigkill_then_resume_matches_the_uninterrupted_run(tmp_path, data_dir, e
     where the checkpoint is saved, so a kill in the milliseconds between loses that one row,
     which no later sitting replays (a kill timed by the checkpoint's appearance fell there in
     one ``make test-full`` of 2026-12-21: ``train/epe/first`` was the mean of steps 0-2, 29.5
-    against 25.8). Training resumes exactly either way (``LastCheckpoint``)."""
+    against 25.8). Training resumes exactly either way (``LastCheckpoint``).
+
+    By epochs (``max_steps=-1``, what the experiments run), Lightning gives the loader's state
+    back only inside an epoch: before the data module kept it too, the epoch after a resume at
+    an epoch's end repeated the first epoch's order (and a kill during the validation that
+    followed the checkpoint skipped that validation on resume)."""
     whole, killed = tmp_path / "whole", tmp_path / "killed"
-    _run(_command(whole, data_dir, every=every))
+    extra = BY_EPOCHS if by_epochs else ()
+    _run(_command(whole, data_dir, *extra, every=every))
 
     env = dict(os.environ, OMP_NUM_THREADS="1")
     victim = subprocess.Popen(
-        _command(killed, data_dir, every=every),
+        _command(killed, data_dir, *extra, every=every),
         cwd=REPO,
         env=env,
         stdout=subprocess.DEVNULL,
@@ -109,7 +141,7 @@ def test_sigkill_then_resume_matches_the_uninterrupted_run(tmp_path, data_dir, e
         assert saved_step in (3, 6, 9)  # the last batch of an epoch
 
     keep_earlier_sitting(killed)  # what the study's runner does before it resumes a run
-    _run(_command(killed, data_dir, "ckpt_path=last", every=every))
+    _run(_command(killed, data_dir, *extra, "ckpt_path=last", every=every))
 
     a, b = _final_state(whole), _final_state(killed)
     assert a["step"] == b["step"] == 12
@@ -134,6 +166,43 @@ def test_sigkill_then_resume_matches_the_uninterrupted_run(tmp_path, data_dir, e
     assert summary_b.keys() == summary_a.keys()
     for key, value in summary_a.items():
         assert summary_b[key] == pytest.approx(value, rel=1e-4, abs=1e-6), key
+    if by_epochs:  # every epoch's validation ran once, with the same result
+        val_a = _validations([whole / "csv" / "metrics.csv"])
+        val_b = _validations(sitting_logs(killed))
+        assert sorted(val_a) == sorted(val_b) == [2, 5, 8, 11]
+        assert val_b == pytest.approx(val_a, rel=1e-5)
+        assert a["lr"] == pytest.approx(0.25 * 0.001)  # two epoch steps past the milestones
+
+
+def test_final_last_checkpoint_is_written_after_the_final_validation(tmp_path, data_dir):
+    """Every 3 steps in epochs of 3: the final step is due for a save. The save waits for the
+    epoch's validation, and training's end saves again, so the final ``last.ckpt`` names the
+    best checkpoint that is on disk (it named the one ``save_top_k=1`` had deleted, and a run
+    resumed from it with ``test_weights=best`` then failed)."""
+    run_dir = tmp_path / "run"
+    command = [
+        sys.executable,
+        "-m",
+        "icg_lightning.train",
+        *TINY_SYNTHETIC,
+        "icg=none",
+        "trainer.max_epochs=2",
+        "trainer.limit_val_batches=1",
+        "callbacks.last_checkpoint.every_n_train_steps=3",
+        "module.image_log_every_n_steps=0",
+        "logger=csv",
+        f"paths.data_dir={data_dir}",
+        f"hydra.run.dir={run_dir}",
+    ]
+    _run([*command, "test=false"])
+    ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ckpt["global_step"] == 6
+    (best,) = [v for k, v in ckpt["callbacks"].items() if k.startswith("ModelCheckpoint")]
+    assert Path(best["best_model_path"]).name == "epoch_001.ckpt"
+    assert Path(best["best_model_path"]).is_file()
+    # a finished run resumed (e.g. killed in its final test) tests its best checkpoint
+    _run([*command, "ckpt_path=last", "test_weights=best", "test_benchmarks=[]"])
+    assert json.loads((run_dir / "results.json").read_text())["synthetic"]["test/epe"] > 0
 
 
 def test_find_last_checkpoint_newest_and_message(tmp_path):

@@ -11,14 +11,16 @@ import hydra
 import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from helpers import TINY_SYNTHETIC, compose_config
-from icg_lightning.checkpoints import build_network, load_checkpoint
+from icg_lightning.checkpoints import CheckpointError, build_network, load_checkpoint
 from icg_lightning.data.io import read_image, read_kitti_disparity, read_pfm, write_image
 from icg_lightning.eval import evaluate
 from icg_lightning.export import export_network
 from icg_lightning.module import StereoLitModule
-from icg_lightning.train import train
+from icg_lightning.provenance import write_run_info
+from icg_lightning.train import checkpoint_to_resume, train
 
 
 @pytest.mark.parametrize("model", ["gwcnet_cpu", "igev_cpu"])
@@ -76,6 +78,55 @@ def test_a_required_option_and_a_wrong_test_weights_stop_train_before_it_builds(
         ValueError, match=r"test_weights=latest: expected one of \('final', 'best'\)"
     ):
         train(cfg)
+    # ckpt_path resumes training: with train=false it was ignored and a random network tested
+    cfg = compose_config("train", ["train=false", "ckpt_path=x.ckpt"], tmp_path, data_dir)
+    with pytest.raises(
+        ValueError,
+        match=r"ckpt_path=x.ckpt resumes training, but train=false: "
+        r"to test a checkpoint's weights give init_from=x.ckpt train=false",
+    ):
+        train(cfg)
+    assert not (tmp_path / "out").exists()
+
+
+def test_checkpoint_to_resume_reads_the_file_and_resumes_a_requeued_slurm_job(tmp_path):
+    cfg = OmegaConf.create({"ckpt_path": None})
+    last = tmp_path / "checkpoints" / "last.ckpt"
+    assert checkpoint_to_resume(cfg, tmp_path, environ={}) is None
+    # SLURM requeued the job (Hydra's submitit launcher: the same command, the same folder)
+    assert checkpoint_to_resume(cfg, tmp_path, environ={"SLURM_RESTART_COUNT": "1"}) is None
+    last.parent.mkdir()
+    torch.save({"state_dict": {}}, last)
+    assert checkpoint_to_resume(cfg, tmp_path, environ={"SLURM_RESTART_COUNT": "2"}) == str(last)
+    assert checkpoint_to_resume(cfg, tmp_path, environ={"SLURM_RESTART_COUNT": "0"}) is None
+    assert checkpoint_to_resume(cfg, tmp_path, environ={"SLURM_JOB_ID": "7"}) is None
+    moved = OmegaConf.create(
+        {
+            "ckpt_path": None,
+            "callbacks": {"last_checkpoint": {"dirpath": str(tmp_path / "elsewhere")}},
+        }
+    )
+    assert checkpoint_to_resume(moved, tmp_path, environ={"SLURM_RESTART_COUNT": "1"}) is None
+    # ckpt_path=last and ckpt_path=PATH
+    last_cfg = OmegaConf.create({"ckpt_path": "last"})
+    assert checkpoint_to_resume(last_cfg, tmp_path, environ={}) == str(last)
+    assert checkpoint_to_resume(OmegaConf.create({"ckpt_path": str(last)}), tmp_path, {}) == str(
+        last
+    )
+    # a corrupt file is the one-line CheckpointError that names it, not Lightning's traceback
+    broken = tmp_path / "broken.ckpt"
+    broken.write_bytes(last.read_bytes()[:40])
+    with pytest.raises(CheckpointError, match=r"cannot read checkpoint .*broken.ckpt"):
+        checkpoint_to_resume(OmegaConf.create({"ckpt_path": str(broken)}), tmp_path, {})
+
+
+def test_a_resumed_sitting_keeps_the_earlier_sittings_run_info(tmp_path):
+    for seed in (1, 2, 3):
+        write_run_info(OmegaConf.create({"seed": seed}), tmp_path)
+    seeds = {p.name: json.loads(p.read_text())["seed"] for p in tmp_path.glob("run_info*.json")}
+    assert seeds == {"run_info.sitting0.json": 1, "run_info.sitting1.json": 2, "run_info.json": 3}
+    assert (tmp_path / "config_resolved.sitting1.yaml").read_text() == "seed: 2\n"
+    assert (tmp_path / "config_resolved.yaml").read_text() == "seed: 3\n"
 
 
 @pytest.fixture(scope="module")

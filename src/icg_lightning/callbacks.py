@@ -4,9 +4,10 @@ Two checkpoints serve two purposes and are kept apart (``conf/callbacks/default.
 
 * the best one by ``val/epe``, written by Lightning's ``ModelCheckpoint`` only after a validation,
   so an unvalidated state can never become "best";
-* ``last.ckpt`` (:class:`LastCheckpoint`), written every ``every_n_train_steps`` steps and at the
-  end of training whatever the metric does: a killed run loses at most N steps, and the final
-  weights of a run are always on disk.
+* ``last.ckpt`` (:class:`LastCheckpoint`), written every ``every_n_train_steps`` steps (at an
+  epoch's last step: after the epoch's validation) and at the end of training whatever the
+  metric does: a killed run loses at most N steps and a validation, and the final weights of a
+  run are always on disk.
 """
 
 from __future__ import annotations
@@ -33,8 +34,15 @@ class LastCheckpoint(Callback):
     needs to continue at the same global step: weights, optimizer, scheduler, the loops'
     progress and the training loader's state (``StatefulDataLoader``).
 
-    It is saved in ``on_train_batch_end``, where Lightning's own ``ModelCheckpoint`` saves too,
-    and Lightning hands the step's metrics to the loggers only after that hook: a run killed in
+    A save due at an epoch's last step waits for ``on_train_epoch_end``, after the epoch's
+    validation: saved at that step, the file held the state before the validation (the
+    Lightning version here then skipped that validation on resume, and the file of a run
+    whose last step is such a step named a best checkpoint ``save_top_k`` had deleted). The
+    loader's state saved there is the data module's to give back (``StereoDataModule
+    .state_dict``). Training's end always saves, so the final file is the final state.
+
+    Other saves happen in ``on_train_batch_end``, where Lightning's own ``ModelCheckpoint``
+    saves too, and Lightning hands the step's metrics to the loggers only after that hook: a run killed in
     the milliseconds between keeps a checkpoint of a step it never logged, and the resumed
     sitting starts after that step, so the rows the logger still held are lost (that step's
     alone when the CSV logger writes every step; with its default of every 100 steps, the last
@@ -52,13 +60,14 @@ class LastCheckpoint(Callback):
         self.dirpath = Path(dirpath)
         self.every_n_train_steps = int(every_n_train_steps)
         self._saved_step: int | None = None
+        self._due_at_epoch_end = False
 
     @property
     def path(self) -> Path:
         return self.dirpath / LAST_NAME
 
-    def save(self, trainer: pl.Trainer) -> None:
-        if self._saved_step == trainer.global_step:
+    def save(self, trainer: pl.Trainer, force: bool = False) -> None:
+        if self._saved_step == trainer.global_step and not force:
             return
         tmp = self.dirpath / f".{LAST_NAME}.tmp"
         # every rank takes part, rank 0 writes; the whole state (optimizer, loops, callbacks):
@@ -71,10 +80,18 @@ class LastCheckpoint(Callback):
     def on_train_batch_end(self, trainer: pl.Trainer, *args) -> None:
         every = self.every_n_train_steps
         if every and trainer.global_step % every == 0:
+            if trainer.fit_loop.epoch_loop.batch_progress.is_last_batch:
+                self._due_at_epoch_end = True
+            else:
+                self.save(trainer)
+
+    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self._due_at_epoch_end:
+            self._due_at_epoch_end = False
             self.save(trainer)
 
     def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self.save(trainer)
+        self.save(trainer, force=True)
 
 
 def find_last_checkpoint(run_dir: str | Path) -> Path:

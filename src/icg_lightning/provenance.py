@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 __all__ = ["git_revision", "write_run_info"]
@@ -45,9 +46,24 @@ def git_revision(repo: str | Path = REPO) -> dict[str, Any]:
 
 
 def write_run_info(cfg: DictConfig, out_dir: str | Path) -> Path:
-    """Write ``run_info.json`` (revision, seed, versions, command) and ``config_resolved.yaml``."""
+    """Write ``run_info.json`` (revision, seed, versions, command) and ``config_resolved.yaml``.
+
+    A run resumed in its folder (``ckpt_path=last``, a requeued SLURM job) writes them again for
+    its sitting; the earlier sitting's two files are kept as ``run_info.sitting<k>.json`` and
+    ``config_resolved.sitting<k>.yaml`` (``k`` from 0 in the order the sittings ran), so the
+    revision and command of every sitting stay on record. Only the process of global rank 0
+    writes (under DDP every process runs this).
+    """
     out_dir = Path(out_dir)
+    if rank_zero_only.rank != 0:
+        return out_dir / "run_info.json"
     out_dir.mkdir(parents=True, exist_ok=True)
+    if (out_dir / "run_info.json").is_file():
+        k = len(list(out_dir.glob("run_info.sitting*.json")))
+        for name, suffix in (("run_info", ".json"), ("config_resolved", ".yaml")):
+            earlier = out_dir / f"{name}{suffix}"
+            if earlier.is_file():
+                earlier.rename(out_dir / f"{name}.sitting{k}{suffix}")
     info = {
         "git": git_revision(),
         "seed": cfg.get("seed"),

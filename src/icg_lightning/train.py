@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ import torch._functorch.config  # compile_network turns off donated buffers
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
-from icg_lightning.callbacks import find_last_checkpoint
+from icg_lightning.callbacks import LAST_NAME, find_last_checkpoint
 from icg_lightning.checkpoints import load_checkpoint, network_state_dict
 from icg_lightning.provenance import write_run_info
 from icg_lightning.teacher_cache import fill_for_training, teacher_settings
@@ -170,7 +171,9 @@ TEST_WEIGHTS = ("final", "best")
 def check_required_options(cfg: DictConfig) -> None:
     """Fail before anything is built when an option of ``required_options`` is null (what an
     experiment needs and only its user has: KITTI's ``init_from``, the IGEV recipe's ImageNet
-    ``model.backbone_weights``), or when ``test_weights`` is not one of :data:`TEST_WEIGHTS`.
+    ``model.backbone_weights``), when ``test_weights`` is not one of :data:`TEST_WEIGHTS`, or
+    when ``ckpt_path`` is given with ``train=false`` (it resumes training: it was ignored, and a
+    randomly initialised network was tested).
 
     A list rather than ``???`` values: OmegaConf keeps an earlier value when a later config
     merges ``???`` onto it, so an experiment cannot make ``conf/train.yaml``'s ``init_from:
@@ -187,6 +190,43 @@ def check_required_options(cfg: DictConfig) -> None:
         )
     if cfg.get("test_weights", "final") not in TEST_WEIGHTS:
         raise ValueError(f"test_weights={cfg.test_weights}: expected one of {TEST_WEIGHTS}")
+    if cfg.get("ckpt_path") and not cfg.get("train", True):
+        raise ValueError(
+            f"ckpt_path={cfg.ckpt_path} resumes training, but train=false: to test a "
+            f"checkpoint's weights give init_from={cfg.ckpt_path} train=false, or run "
+            f"python -m icg_lightning.eval ckpt_path={cfg.ckpt_path}"
+        )
+
+
+def checkpoint_to_resume(
+    cfg: DictConfig, out_dir: Path, environ: Mapping[str, str] = os.environ
+) -> str | None:
+    """The checkpoint ``fit`` resumes from, or None for a fresh start.
+
+    ``ckpt_path=last``: the newest ``last.ckpt`` under the run folder. ``ckpt_path=PATH``: that
+    file, read once here so that a missing or corrupt one ends with one line naming it (the
+    ``CheckpointError`` of :func:`~icg_lightning.checkpoints.load_checkpoint`), not with
+    Lightning's traceback. ``ckpt_path`` unset in a job that SLURM requeued
+    (``SLURM_RESTART_COUNT`` > 0: Hydra's submitit launcher requeues a preempted or timed-out
+    job with the same command line and the same run folder) resumes from the folder's
+    ``checkpoints/last.ckpt`` when there is one; otherwise the requeued job would start again
+    from step 0 and overwrite the first sitting's checkpoints.
+    """
+    ckpt_path = cfg.get("ckpt_path")
+    if ckpt_path == "last":
+        return str(find_last_checkpoint(out_dir))
+    if ckpt_path:
+        load_checkpoint(ckpt_path)
+        return str(ckpt_path)
+    restarts = environ.get("SLURM_RESTART_COUNT", "")
+    if restarts.isdigit() and int(restarts) > 0:
+        folder = OmegaConf.select(cfg, "callbacks.last_checkpoint.dirpath")
+        last = Path(folder or out_dir / "checkpoints") / LAST_NAME
+        if last.is_file():
+            log.info("SLURM requeued this job (restart %s): resuming from %s", restarts, last)
+            return str(last)
+        log.info("SLURM requeued this job (restart %s) before its first last.ckpt", restarts)
+    return None
 
 
 def weights_to_test(cfg: DictConfig, trainer: pl.Trainer) -> str | None:
@@ -241,9 +281,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         if cache is not None:
             datamodule.use_teacher_cache(cache, int(cfg.teacher.max_keypoints))
     if cfg.get("train", True):
-        ckpt_path = cfg.get("ckpt_path")
-        if ckpt_path == "last":
-            ckpt_path = str(find_last_checkpoint(out_dir))
+        ckpt_path = checkpoint_to_resume(cfg, out_dir)
         trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
         metrics.update({k: float(v) for k, v in trainer.callback_metrics.items()})
         if module.stream_record and trainer.is_global_zero:

@@ -8,6 +8,12 @@ defaults:
   - submitit_slurm
 
 timeout_min: 4320
+# A job that reaches timeout_min is requeued up to this many times (a preempted one always is):
+# submitit signals it signal_delay_s before the end and requeues it with the same command line
+# and run folder, and train resumes from that folder's checkpoints/last.ckpt, as SLURM's
+# SLURM_RESTART_COUNT says it was requeued (train.checkpoint_to_resume). It loses the steps
+# since that last.ckpt (callbacks.last_checkpoint.every_n_train_steps).
+max_num_timeout: 3
 nodes: ${oc.select:trainer.num_nodes,1}
 gpus_per_node: ${trainer.devices}
 tasks_per_node: ${trainer.devices}

@@ -317,6 +317,33 @@ class StereoDataModule(pl.LightningDataModule):
         self._skips: SkipCounter | None = None
         self._skips_reported = 0
         self._teacher_cache: tuple[Any, int] | None = None
+        self._train_loader_state: dict[str, Any] | None = None
+
+    # ----------------------------------------------------------------- resuming
+    # Lightning gives the training loader its saved state back only in a run resumed inside an
+    # epoch. A run resumed from a checkpoint written at an epoch's end (LastCheckpoint writes
+    # one there, after the epoch's validation) gets a fresh loader: its generator, seeded
+    # again, repeats the first epoch's order, and its new workers draw other crops. The data
+    # module's own state, which Lightning saves with every checkpoint and gives back on every
+    # resume, therefore holds the loader's state too, and the next training loader starts from
+    # it. Under DDP Lightning rebuilds the loader around its DistributedSampler, whose order
+    # follows the epoch anyway, and the rebuilt loader does not get this state.
+    def state_dict(self) -> dict[str, Any]:
+        """The training loader's state (``StatefulDataLoader``), or nothing outside training."""
+        trainer = getattr(self, "trainer", None)
+        loader = trainer.train_dataloader if trainer is not None and trainer.training else None
+        if loader is None or not hasattr(loader, "state_dict"):
+            return {}
+        state = loader.state_dict()
+        if trainer.fit_loop.epoch_loop.batch_progress.is_last_batch:
+            # every batch of the epoch was drawn: the next iterator starts the next epoch (a
+            # loader given this state unmarked would first finish the finished epoch, empty)
+            state = {**state, "_iterator_finished": True}
+        return {"train_loader": state}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Keep a saved training loader state for the next :meth:`train_dataloader`."""
+        self._train_loader_state = state_dict.get("train_loader")
 
     def use_teacher_cache(self, cache: Any, max_keypoints: int) -> None:
         """Give every training sample the cached teacher output (``sample["teacher"]``).
@@ -441,6 +468,11 @@ class StereoDataModule(pl.LightningDataModule):
         )
         if isinstance(loader, _SkipReportingLoader):
             loader.report = self.log_skipped
+        if train and self._train_loader_state is not None:
+            # the same state Lightning loads into a run resumed inside an epoch: loading it
+            # twice is loading it once (it takes effect when the loader's iterator is made)
+            loader.load_state_dict(self._train_loader_state)
+            self._train_loader_state = None
         return loader
 
     def _skip_counter(self) -> SkipCounter:
