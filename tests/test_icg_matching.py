@@ -89,13 +89,27 @@ def test_between_tolerances_and_invalid_gt_are_ignored():
     disp, valid = _scene(5.0)
     valid[12, 30] = False
     kl = torch.tensor([[10.0, 5.0], [20.0, 8.0], [30.0, 12.0]])
-    # left 0: 3 px off (between 2 and 5: ignored); left 1: 7 px off (unmatched); left 2: no GT.
-    kr = torch.tensor([[8.0, 5.0], [15.0, 15.0], [25.0, 12.0]])
+    # left 0: 3 px off (between 2 and 5: ignored); left 1: 12 px off (unmatched); left 2: no GT.
+    kr = torch.tensor([[8.0, 5.0], [15.0, 20.0], [25.0, 12.0], [41.0, 12.0], [32.0, 15.0]])
     matches, ul, ur = _lists(ground_truth_matches(kl, kr, disp, valid))
     assert matches == [] and ul == [1]
-    # right 0 is reached by left 0 (3 <= 5) -> ignored; right 1 is reached by nobody;
-    # right 2 would pair with the unlabelled left 2 -> nobody reaches it either.
-    assert ur == [1, 2]
+    # right 0 is reached by left 0 (3 <= 5) -> ignored; right 1 by nobody, 8 rows from left 2
+    # -> unmatched. Left 2 (no GT) is seen somewhere on (30 - d, 12), d >= 0: right 2 lies on
+    # that half-line and right 4 3.6 px from its end, so either may be its partner -> ignored;
+    # right 3 lies 11 px past its end, where no partner of it can be -> unmatched.
+    assert ur == [1, 3]
+
+
+def test_the_partner_of_a_keypoint_beyond_max_disp_valid_is_not_unmatched():
+    # SceneFlow: valid = 0 < d < 192; a near object at d = 200 keeps the GT dense (99 %)
+    disp = torch.full((256, 512), 20.0)
+    disp[100:130, 220:260] = 200.0
+    valid = disp < 192
+    kl = torch.tensor([[240.0, 110.0], [100.0, 50.0]])  # on the object, on the background
+    kr = torch.tensor([[40.0, 110.0], [80.0, 50.0], [300.0, 200.0]])  # their partners, a stray
+    matches, ul, ur = _lists(ground_truth_matches(kl, kr, disp, valid))
+    # right 0, left 0's partner, was unmatched (pushed to the dustbin by the hard loss)
+    assert matches == [[1, 1]] and ul == [] and ur == [2]
 
 
 def test_mutual_nearest_only():

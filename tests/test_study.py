@@ -350,21 +350,26 @@ def test_study_config_arms_are_config_options():
 # code that keeps these numbers keeps the study's runs comparable with the ones already in
 # experiments/results/study/; a change that moves them invalidates those runs (rerun the study,
 # then update the numbers here). Recorded with torch 2.13.0 on the CPU.
+# cross_hard moved on 2026-12-21 (5.72658 -> 5.72203; 0.75x teacher 5.28636 -> 5.26528): the
+# partner of a left keypoint without valid GT is no longer labelled unmatched (icg/matching.py).
+# The fixed batch is of the Motorcycle pair, which has pixels without GT; the study trains on
+# the synthetic set, whose 400 training maps have none (every pixel 0 < d < 64, measured), so
+# its targets, losses and runs are those of the code before.
 PINNED_LOSSES = {
     "none": {"disp": 46.4054, "total": 46.4054},
     "full": {
         "disp": 46.4054,
         "intra": 0.0181312,
         "cross_soft": 5.01239,
-        "cross_hard": 5.72658,
-        "total": 53.588,
+        "cross_hard": 5.72203,
+        "total": 53.5857,
     },
     "balanced": {
         "disp": 46.4054,
         "intra": 0.0181312,
         "cross_soft": 5.01239,
-        "cross_hard": 5.72658,
-        "total": 63.7415,
+        "cross_hard": 5.72203,
+        "total": 63.7392,
     },
     "balanced_intra": {"disp": 46.4054, "intra": 0.0181312, "total": 58.372},
     # The cheaper teachers: at 0.75x the teacher finds other keypoints (every ICG term moves);
@@ -373,15 +378,15 @@ PINNED_LOSSES = {
         "disp": 46.4054,
         "intra": 0.0189528,
         "cross_soft": 4.74869,
-        "cross_hard": 5.28636,
-        "total": 53.3182,
+        "cross_hard": 5.26528,
+        "total": 53.3077,
     },
     "full_matcher_bf16": {
         "disp": 46.4054,
         "intra": 0.0181312,
         "cross_soft": 5.00748,
-        "cross_hard": 5.72658,
-        "total": 53.5855,
+        "cross_hard": 5.72203,
+        "total": 53.5833,
     },
 }
 # bfloat16 products may round differently on another CPU (AMX, AVX512-BF16 or emulated): the

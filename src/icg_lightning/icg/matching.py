@@ -13,8 +13,13 @@ Rules (one image pair; keypoints are (x, y) input pixels, integer = pixel centre
   ``j`` (mutual); UNMATCHED if ``e > unmatched_tol`` (or there is no right keypoint); IGNORED
   in between, or when within ``match_tol`` but not mutual (ambiguous).
 - A right keypoint is UNMATCHED if no warped left keypoint of the previous step lies within
-  ``unmatched_tol`` of it, but ONLY when the GT is dense: with sparse GT (KITTI's LiDAR) the left
-  point that sees it may simply carry no label. Dense is given, or derived per image as
+  ``unmatched_tol`` of it and none without valid GT could be its partner (such a keypoint is
+  seen somewhere on the half-line ``(x - d, y)``, ``d >= 0``: a right keypoint within
+  ``unmatched_tol`` of it is not proven unmatched; the paper's ``U_r`` warps left points, and
+  these cannot be warped), but ONLY when the GT is
+  dense: with sparse GT (KITTI's LiDAR) the left point that sees it may simply carry no label.
+  (Before 2026-12-21 the partner of such a left keypoint, e.g. on a SceneFlow object at
+  ``d >= 192``, was labelled unmatched and pushed to the dustbin by the hard loss.) Dense is given, or derived per image as
   ``valid.mean() >= dense_threshold`` (0.9: SceneFlow's ``disp < 192`` mask is ~all pixels,
   KITTI's is ~20-35 %).
 
@@ -183,7 +188,15 @@ def batched_ground_truth(
     else:
         dense_t = torch.as_tensor(dense, dtype=torch.bool, device=device).expand(b)
     reached = (dist <= unmatched_tol).any(dim=1)  # [B, N]
-    unmatched_r = mask_r & ~reached & dense_t[:, None]
+    # A left keypoint without valid GT (SceneFlow's d >= 192, a hole) warps to an unknown point
+    # of the half-line (x - d, y + shift), d >= 0. A right keypoint within unmatched_tol of that
+    # half-line may be its partner, so it is not proven unmatched.
+    unknown = mask_l & ~labelled  # [B, K]
+    row_gap = kpts_r[..., 1][:, None, :] - (kpts_l[..., 1] + shift)[:, :, None]  # [B, K, N]
+    past_end = (kpts_r[..., 0][:, None, :] - kpts_l[..., 0][:, :, None]).clamp(min=0)
+    to_half_line = torch.hypot(row_gap, past_end.to(row_gap.dtype))
+    maybe_partner = unknown[:, :, None] & (to_half_line <= unmatched_tol)
+    unmatched_r = mask_r & ~reached & ~maybe_partner.any(dim=1) & dense_t[:, None]
 
     target = torch.zeros(b, k + 1, n + 1, dtype=torch.bool, device=device)
     rows = torch.arange(k, device=device)[None].expand(b, k)
