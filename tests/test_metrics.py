@@ -1,11 +1,13 @@
 """Metric values against hand-computed ones."""
 
+import json
 import math
 
 import pytest
 import torch
 
 from icg_lightning.metrics import DisparityMetrics, disparity_metrics
+from icg_lightning.utils import write_results
 
 
 def test_single_image_hand_computed():
@@ -72,6 +74,34 @@ def test_image_without_valid_pixels_is_skipped_and_nan_when_alone():
         metric = DisparityMetrics(reduction=reduction)
         metric.update(pred, gt, torch.zeros_like(valid))
         assert all(math.isnan(v.item()) for v in metric.compute().values())
+
+
+def test_a_non_finite_prediction_is_an_outlier_and_an_infinite_error():
+    gt = torch.full((2, 2), 10.0)
+    pred = torch.tensor([[10.0, float("nan")], [float("inf"), 10.5]])
+    m = disparity_metrics(pred, gt, torch.ones(2, 2, dtype=torch.bool))
+    # NaN counted as an inlier before (a NaN error fails every err > N): bad-3 0 %, D1 0 %
+    assert {k: m[k].item() for k in ("bad1", "bad2", "bad3", "d1")} == dict.fromkeys(
+        ("bad1", "bad2", "bad3", "d1"), 50.0
+    )
+    assert m["epe"].item() == float("inf")
+    # on a pixel that is not evaluated it changes nothing
+    valid = torch.tensor([[True, False], [False, True]])
+    m = disparity_metrics(pred, gt, valid)
+    assert m["epe"].item() == pytest.approx(0.25) and m["bad1"].item() == 0.0
+    metric = DisparityMetrics(reduction="pooled")
+    metric.update(pred[None, None], gt[None, None], torch.ones(1, 1, 2, 2, dtype=torch.bool))
+    assert metric.compute()["bad3"].item() == 50.0
+
+
+def test_results_json_is_strict_json_with_null_for_non_finite_values(tmp_path):
+    write_results(
+        {"kitti": {"test/epe": float("nan"), "test/d1": float("inf"), "n": 3.5}}, tmp_path
+    )
+    text = (tmp_path / "results.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == {"kitti": {"n": 3.5, "test/d1": None, "test/epe": None}}
+    assert "| kitti | 3.500 | inf | nan |" in (tmp_path / "results.md").read_text()
 
 
 def test_torchmetric_matches_functional_over_batches():

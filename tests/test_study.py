@@ -242,6 +242,18 @@ def test_runs_with_different_data_streams_are_not_paired():
     assert "2/2 (1 unpaired: other data stream)" in markdown_summary(list(rows.values()), "none")
 
 
+def test_aggregate_skips_the_null_that_results_json_writes_for_nan():
+    records = [r for r in FIXTURE if r["arm"] in ("none", "full")]
+    first = records[0]
+    bench = next(iter(first["results"]))
+    spoiled = {**first["results"], bench: {**first["results"][bench], "test/epe": None}}
+    records[0] = {**first, "results": spoiled}
+    rows = {(r["benchmark"], r["arm"], r["metric"]): r for r in aggregate(records, "none")}
+    before = {(r["benchmark"], r["arm"], r["metric"]): r for r in aggregate(FIXTURE, "none")}
+    key = (bench, first["arm"], "test/epe")
+    assert rows[key]["n"] == before[key]["n"] - 1
+
+
 def test_plan_is_seed_major_and_skips_finished(tmp_path):
     cfg = OmegaConf.create(OmegaConf.to_container(STUDY, resolve=False))
     with open_dict(cfg):

@@ -62,7 +62,9 @@ def per_image_metrics(
 
     Returns:
         ``(sums, counts)``: ``sums[name]`` is ``[B]`` (error sum for ``epe``, outlier count for
-        the others) and ``counts`` is ``[B]`` the number of evaluated pixels.
+        the others) and ``counts`` is ``[B]`` the number of evaluated pixels. A NaN or infinite
+        prediction on an evaluated pixel is an outlier of every threshold and makes the EPE
+        infinite.
     """
     pred, gt, valid = _as_batch(pred, "pred"), _as_batch(gt, "gt"), _as_batch(valid, "valid")
     if pred.shape != gt.shape or gt.shape != valid.shape:
@@ -74,7 +76,10 @@ def per_image_metrics(
     if max_disp is not None:
         mask = mask & (gt < max_disp)
     gt_safe = torch.where(mask, gt, torch.zeros_like(gt))
-    err = torch.where(mask, (pred - gt_safe).abs(), torch.zeros_like(gt))
+    # A non-finite prediction is an unbounded error: an outlier at every threshold and an
+    # infinite EPE (a NaN error would fail every ``err > N`` and count as an inlier).
+    err = (pred - gt_safe).abs().nan_to_num(nan=float("inf"), posinf=float("inf"))
+    err = torch.where(mask, err, torch.zeros_like(gt))
     maskf = mask.float()
     sums = {
         "epe": err.sum(dim=(1, 2)),

@@ -309,8 +309,9 @@ def aggregate(records: Iterable[dict[str, Any]], baseline: str = "none") -> list
     for r in records:
         for bench, metrics in r["results"].items():
             for key, _ in METRICS:
-                if key in metrics and math.isfinite(metrics[key]):
-                    values.setdefault((bench, r["arm"], key), {})[int(r["seed"])] = metrics[key]
+                value = metrics.get(key)  # results.json writes NaN / inf as null
+                if isinstance(value, (int, float)) and math.isfinite(value):
+                    values.setdefault((bench, r["arm"], key), {})[int(r["seed"])] = value
     rows = []
     arms_in_order = list(dict.fromkeys([baseline] + [a for _, a, _ in values]))
     benches = list(dict.fromkeys(b for b, _, _ in values))

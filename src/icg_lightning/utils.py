@@ -8,6 +8,7 @@ import ctypes.util
 import functools
 import json
 import logging
+import math
 import os
 import sys
 import warnings
@@ -397,10 +398,23 @@ def eval_trainer_kwargs(
 
 
 def write_results(results: dict[str, dict[str, float]], out_dir: str | Path) -> Path:
-    """Write ``{benchmark: {metric: value}}`` as ``results.json`` and ``results.md``."""
+    """Write ``{benchmark: {metric: value}}`` as ``results.json`` and ``results.md``.
+
+    ``results.json`` is strict JSON: a NaN (nothing evaluable) or infinite (a prediction that
+    is not finite) value is written as ``null``, which Python's ``json`` would otherwise write
+    as a bare ``NaN`` / ``Infinity`` that other readers (jq, JavaScript) refuse.
+    ``results.md`` prints them as they are.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "results.json").write_text(json.dumps(results, indent=2, sort_keys=True))
+    strict = {
+        bench: {
+            k: v if not isinstance(v, float) or math.isfinite(v) else None for k, v in r.items()
+        }
+        for bench, r in results.items()
+    }
+    text = json.dumps(strict, indent=2, sort_keys=True, allow_nan=False)
+    (out_dir / "results.json").write_text(text)
     columns = sorted({k for r in results.values() for k in r})
     lines = ["| benchmark | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
     for bench, r in results.items():
