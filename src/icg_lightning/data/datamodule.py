@@ -331,7 +331,8 @@ class StereoDataModule(pl.LightningDataModule):
     def state_dict(self) -> dict[str, Any]:
         """The training loader's state (``StatefulDataLoader``), or nothing outside training."""
         trainer = getattr(self, "trainer", None)
-        loader = trainer.train_dataloader if trainer is not None and trainer.training else None
+        fitting = trainer is not None and trainer.state.fn == "fit"  # the best one: validating
+        loader = trainer.train_dataloader if fitting else None
         if loader is None or not hasattr(loader, "state_dict"):
             return {}
         state = loader.state_dict()
