@@ -50,10 +50,30 @@ PAPER = {
     ("table7", "cross", 6): {"test/epe": 0.606, "test/bad3": 2.58},
 }
 DEFAULT_LAYERS = {"intra_layers": 2, "cross_layers": 4}
+# The paper's networks (GwcNet-gc on SceneFlow; IGEV-Stereo) and teacher (SuperPoint + SuperGlue).
+PAPER_MODELS = {"gwcnet_gc": "gwcnet", "igev_stereo": "igev"}
+PAPER_TEACHER = "superpoint_superglue"
+# Overrides that change the recipe (a job with one is not the paper's row), except these keys:
+# where the data or weight files are, how many devices share the batch, decoder depths (Table 7).
+RECIPE_PREFIXES = ("optim.", "model.", "icg.", "teacher.", "data.", "trainer.", "module.")
+NOT_RECIPE = {
+    "data.root",
+    "data.num_workers",
+    "data.batch_size",  # per device: 16 in total is 2 per GPU on 8 GPUs
+    "model.backbone_weights",
+    "teacher.superpoint_weights",
+    "teacher.superglue_weights",
+    "icg.intra_layers",
+    "icg.cross_layers",
+    "trainer.devices",
+    "trainer.num_nodes",
+    "module.image_log_every_n_steps",
+}
 
 
 def _choices(job: Path, overrides: list[str]) -> dict[str, object]:
-    """Config group choices (``model``, ``icg``, ``data``, ``experiment``) and ICG key overrides."""
+    """Config group choices (``model``, ``icg``, ``data``, ``experiment``, ``teacher``) and the
+    job's key overrides."""
     choices: dict[str, object] = {}
     hydra_yaml = job / ".hydra" / "hydra.yaml"
     if hydra_yaml.is_file():
@@ -68,20 +88,21 @@ def _choices(job: Path, overrides: list[str]) -> dict[str, object]:
 def paper_values(choices: dict[str, object]) -> tuple[str, dict[str, float]] | None:
     """``(label, {metric: value})`` of the paper row a job reproduces, or ``None``.
 
-    A job matches only with the paper's settings: a SceneFlow data option, a GwcNet or IGEV
-    model, one of the four ``icg`` options and no weight override; decoder depths other than
-    the defaults match only within the Table 7 experiments.
+    A job matches only with the paper's settings: a SceneFlow data option, the paper's network
+    (GwcNet-gc or IGEV-Stereo: ``PAPER_MODELS``) and, with ICG, its teacher (SuperPoint +
+    SuperGlue), one of the four ``icg`` options, and no override that changes the recipe
+    (``RECIPE_PREFIXES`` but ``NOT_RECIPE``: a loss weight, the epochs, the precision, a crop,
+    ...); decoder depths other than the defaults match only within the Table 7 experiments.
     """
     if not str(choices.get("data", "")).startswith("sceneflow"):
         return None
-    model = str(choices.get("model", ""))
-    family = (
-        "igev" if model.startswith("igev") else "gwcnet" if model.startswith("gwcnet") else None
-    )
+    family = PAPER_MODELS.get(str(choices.get("model", "")))
     icg = str(choices.get("icg", ""))
     if family is None or icg not in ("none", "intra", "intra_soft", "full"):
         return None
-    if any(str(k).startswith("icg.lambda") for k in choices):
+    if icg != "none" and choices.get("teacher") != PAPER_TEACHER:
+        return None
+    if any(str(k).startswith(RECIPE_PREFIXES) and k not in NOT_RECIPE for k in choices):
         return None
     layers = {k: int(choices.get(f"icg.{k}", v)) for k, v in DEFAULT_LAYERS.items()}
     experiment = str(choices.get("experiment", ""))
@@ -111,7 +132,9 @@ def collect(sweep_dir: str | Path) -> list[dict[str, object]]:
     for results_path in sorted(Path(sweep_dir).glob("*/results.json")):
         job = results_path.parent
         overrides_path = job / ".hydra" / "overrides.yaml"
-        overrides = yaml.safe_load(overrides_path.read_text()) if overrides_path.is_file() else []
+        overrides = (
+            (yaml.safe_load(overrides_path.read_text()) or []) if overrides_path.is_file() else []
+        )
         match = paper_values(_choices(job, overrides))
         for benchmark, metrics in json.loads(results_path.read_text()).items():
             paper = (

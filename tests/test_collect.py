@@ -42,6 +42,7 @@ def test_paper_values_stand_beside_ours(tmp_path):
         "model": "gwcnet_gc",
         "icg": "full",
         "experiment": "ablation_full",
+        "teacher": "superpoint_superglue",
     }
     ours = {"test/epe": 0.700, "test/bad3": 3.10, "test_noc/epe": 0.400, "test_occ/epe": 2.50}
     _paper_job(
@@ -59,7 +60,16 @@ def test_paper_values_stand_beside_ours(tmp_path):
     )  # not the paper's
     synthetic = dict(sceneflow, data="synthetic")
     _paper_job(tmp_path, 4, synthetic, ["icg=none"], {"synthetic": ours})
+    # not the paper's either: another network, another teacher, another recipe
+    _paper_job(tmp_path, 5, dict(sceneflow, model="gwcnet_cpu"), [], {"sceneflow": ours})
+    _paper_job(tmp_path, 6, dict(sceneflow, teacher="aliked_lightglue"), [], {"sceneflow": ours})
+    _paper_job(tmp_path, 7, sceneflow, ["trainer.max_epochs=4"], {"sceneflow": ours})
+    # the paper's, where the data are and how many GPUs share the batch say nothing of it
+    where = ["data.root=/d", "trainer.devices=8", "data.batch_size=2", "icg=none"]
+    _paper_job(tmp_path, 8, dict(sceneflow, teacher="none"), where, {"sceneflow": ours})
     rows = collect(tmp_path)
+    assert [r["paper"] for r in rows[5:8]] == [None, None, None]
+    assert rows[8]["paper"][0] == "Table 4, gwcnet none / Table 6"
     assert rows[0]["paper"][0] == "Table 4, gwcnet none / Table 6"
     assert rows[1]["paper"] == (
         "Table 4, gwcnet intra_soft",

@@ -1,5 +1,6 @@
 # @package _global_
-# GwcNet-gc on SceneFlow with the full ICG method (paper Table 4, last GwcNet row; Table 1).
+# GwcNet-gc on SceneFlow with the full ICG method (paper Table 4, last GwcNet row; Table 1's
+# "Ours" is IGEV-Stereo's: sceneflow_igev, with GwcNet there only as the baseline 0.765).
 #   python -m icg_lightning.train +experiment=sceneflow_gwcnet data.root=/path/to/sceneflow
 # Recipe (paper sec. 4.1): 64 epochs, Adam 1e-3 halved after epochs 20/32/40/48/56, batch 16
 # (GwcNet main.py default; data.batch_size is per GPU with trainer=ddp), random 256x512 crops; the paper's
