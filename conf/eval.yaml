@@ -25,6 +25,7 @@ ckpt_path: ???
 test_benchmarks: []
 eval_max_disp: ${protocol.max_disp} # conf/protocol.yaml
 eval_reduction: ${protocol.reduction}
+eval_min_valid_share: ${protocol.min_valid_share}
 eval_pad_multiple: ${protocol.pad_multiple}
 # pictures of the first N test samples of each benchmark, and report.md (0: neither). With a
 # checkpoint of an ICG run, also the teacher's and the student's interest maps and the matches.

@@ -6,3 +6,7 @@ protocol:
   # pixel alike) | outliers_pooled (IGEV-Stereo's evaluate_stereo.py on SceneFlow and KITTI:
   # EPE per image, bad-N and D1 over all pixels; the IGEV experiments set it)
   reduction: per_image
+  # images whose evaluated pixels (valid & gt < max_disp) are fewer than this share of their
+  # pixels with ground truth are skipped: 0 evaluates every image; GwcNet's SceneFlow test
+  # uses 0.1 (sceneflow_gwcnet sets it, with the test set's max_disp_valid: null)
+  min_valid_share: 0.0

@@ -61,6 +61,7 @@ module:
   scheduler_interval: ${optim.interval}
   eval_max_disp: ${protocol.max_disp} # metrics on valid & gt < eval_max_disp (conf/protocol.yaml)
   eval_reduction: ${protocol.reduction}
+  eval_min_valid_share: ${protocol.min_valid_share}
   eval_pad_multiple: ${protocol.pad_multiple} # test-time padding, cropped back before the metrics
   image_log_every_n_steps: 200 # TensorBoard pictures (left, GT, prediction, error)
   grad_ratio_every_n_steps: 50 # log train/grad_ratio_<term>: ICG gradient on the unary features over L_disp's

@@ -230,6 +230,22 @@ def test_each_baseline_is_scored_as_its_official_evaluation(tmp_path, experiment
     assert module._metric(module.test_metrics, "0").reduction == reduction
 
 
+@pytest.mark.parametrize("experiment", ["sceneflow_gwcnet", "ablation_intra", "decoder_cross"])
+def test_gwcnet_sceneflow_experiments_test_as_gwcnet_does(tmp_path, experiment):
+    """Bottom-right 512x960 crops, 0 < gt < 192, images under 10 % of such pixels skipped."""
+    cfg = compose_config("train", [f"+experiment={experiment}"], tmp_path)
+    for split in ("val_dataset", "test_dataset"):
+        node = cfg.data[split]
+        assert node.max_disp_valid is None and node.transform.height == 512
+        transform = hydra.utils.instantiate(node.transform)
+        assert repr(transform) == "BottomRightCrop(512, 960)"
+    assert cfg.module.eval_max_disp == 192
+    module = hydra.utils.instantiate(cfg.module, net=torch.nn.Identity(), teacher=None, icg=None)
+    assert module._metric(module.test_metrics, "0").min_valid_share == 0.1
+    igev = compose_config("train", ["+experiment=sceneflow_igev"], tmp_path)  # IGEV's: whole frames
+    assert igev.data.test_dataset.get("transform") is None and igev.module.eval_min_valid_share == 0
+
+
 def test_slurm_launcher_composes(tmp_path):
     overrides = ["hydra/launcher=slurm", "trainer=ddp"]
     cfg = compose_config("train", overrides, tmp_path, return_hydra_config=True)

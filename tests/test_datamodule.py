@@ -12,7 +12,7 @@ from icg_lightning.data.datamodule import StereoDataModule
 from icg_lightning.data.motorcycle import MotorcycleDataset
 from icg_lightning.data.sceneflow import SceneFlowDataset
 from icg_lightning.data.synthetic import ensure_synthetic
-from icg_lightning.data.transforms import CenterCrop, Compose, PadTo, RandomCrop
+from icg_lightning.data.transforms import BottomRightCrop, CenterCrop, Compose, PadTo, RandomCrop
 from icg_lightning.utils import data_option_config
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "data"
@@ -109,6 +109,18 @@ def test_named_eval_sets_and_padding(tmp_path):
     assert next(iter(loaders[1]))["meta"]["crop"].tolist() == [[226, 322]]
     with pytest.raises(ValueError, match="larger than 32x32"):
         PadTo(32, 32)(SceneFlowDataset(tmp_path, split="test")[0])
+
+
+def test_bottom_right_crop_keeps_the_last_rows_and_columns():
+    sample = {"left": torch.rand(3, 10, 12), "right": torch.rand(3, 10, 12),
+              "disp": torch.rand(1, 10, 12), "valid": torch.rand(1, 10, 12) > 0.5,
+              "meta": {"size": torch.tensor([10, 12])}}  # fmt: skip
+    out = BottomRightCrop(7, 9)(sample)
+    for key in ("left", "right", "disp", "valid"):
+        assert torch.equal(out[key], sample[key][:, 3:, 3:]), key
+    assert out["meta"]["crop"].tolist() == [3, 3]
+    with pytest.raises(ValueError, match="BottomRightCrop: sample 10x12 is smaller than the crop"):
+        BottomRightCrop(11, 9)(sample)
 
 
 def test_compose_and_random_crop_are_seeded():

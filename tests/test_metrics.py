@@ -94,6 +94,25 @@ def test_a_non_finite_prediction_is_an_outlier_and_an_infinite_error():
     assert metric.compute()["bad3"].item() == 50.0
 
 
+def test_min_valid_share_skips_images_with_too_little_ground_truth_below_max_disp():
+    # GwcNet's SceneFlow test: image 1 has 2 of its 40 GT pixels below 192 (5 % < 10 %)
+    gt = torch.full((2, 1, 4, 10), 50.0)
+    gt[1] = 300.0
+    gt[1, 0, 0, :2] = 50.0
+    pred = gt + torch.tensor([1.0, 3.0]).view(2, 1, 1, 1)  # errors 1 and 3 px
+    valid = torch.ones_like(gt, dtype=torch.bool)
+    assert disparity_metrics(pred, gt, valid)["epe"].item() == pytest.approx(2.0)
+    kept = disparity_metrics(pred, gt, valid, min_valid_share=0.1)
+    assert kept["epe"].item() == pytest.approx(1.0) and kept["bad2"].item() == 0.0
+    # at 5 % exactly it counts (GwcNet skips below the share)
+    assert disparity_metrics(pred, gt, valid, min_valid_share=0.05)["epe"].item() == pytest.approx(
+        2.0
+    )
+    metric = DisparityMetrics(min_valid_share=0.1)
+    metric.update(pred, gt, valid)
+    assert metric.compute()["epe"].item() == pytest.approx(1.0)
+
+
 def test_results_json_is_strict_json_with_null_for_non_finite_values(tmp_path):
     write_results(
         {"kitti": {"test/epe": float("nan"), "test/d1": float("inf"), "n": 3.5}}, tmp_path

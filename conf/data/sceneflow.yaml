@@ -7,7 +7,8 @@
 # (protocol.pad_multiple) and cropped back; metrics on pixels with 0 < gt < 192 (max_disp_valid),
 # per image, averaged over every image (one without such a pixel, if any, is skipped). GwcNet's own
 # test differs: it crops each pair to its bottom-right 960x512 (the top 28 rows dropped) and skips
-# an image whose 0 < gt < 192 pixels are under 10 % of its gt > 0 pixels (utils/metrics.py).
+# an image whose 0 < gt < 192 pixels are under 10 % of its gt > 0 pixels (utils/metrics.py);
+# experiment/sceneflow_gwcnet.yaml (and the GwcNet ablations, built on it) test that way.
 defaults:
   # the training augmentation: an option of data/transform (random_crop, igev_dense, igev_sparse)
   - transform@train_dataset.transform: random_crop

@@ -14,6 +14,20 @@ defaults:
   - override /trainer: gpu
 
 task_name: sceneflow_gwcnet
+# GwcNet's own SceneFlow test (paper sec. 4.1: "all other settings consistent with the original
+# works"; its baseline 0.765 is GwcNet's published figure): each test pair cropped to its
+# bottom-right 512x960, the metrics on 0 < gt < 192 (protocol.max_disp), and an image skipped
+# when those pixels are under 10 % of its pixels with ground truth, which therefore keeps the
+# ones >= 192 (max_disp_valid: null). The test set follows val_dataset (data/sceneflow.yaml).
+data:
+  val_dataset:
+    max_disp_valid: null
+    transform:
+      _target_: icg_lightning.data.transforms.BottomRightCrop
+      height: 512
+      width: 960
+protocol:
+  min_valid_share: 0.1
 tags: [sceneflow, gwcnet, icg]
 test_benchmarks: []
 trainer:

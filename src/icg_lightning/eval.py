@@ -59,6 +59,7 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
         icg=icg,
         eval_max_disp=cfg.eval_max_disp,
         eval_reduction=cfg.get("eval_reduction", "per_image"),
+        eval_min_valid_share=cfg.get("eval_min_valid_share", 0.0),
         eval_pad_multiple=cfg.eval_pad_multiple,
     )
     results, datamodules = run_benchmarks(

@@ -16,6 +16,7 @@ dataset weighted equally) is available through ``reduction="pooled"``, and
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -51,7 +52,11 @@ def _as_batch(x: Tensor, name: str) -> Tensor:
 
 
 def per_image_metrics(
-    pred: Tensor, gt: Tensor, valid: Tensor, max_disp: float | None = 192
+    pred: Tensor,
+    gt: Tensor,
+    valid: Tensor,
+    max_disp: float | None = 192,
+    min_valid_share: float = 0.0,
 ) -> tuple[dict[str, Tensor], Tensor]:
     """Per-image sums of each metric and the count of evaluated pixels.
 
@@ -59,6 +64,11 @@ def per_image_metrics(
         pred, gt: ``[B,1,H,W]``, ``[B,H,W]`` or ``[H,W]`` disparities in pixels.
         valid: bool mask of the same shape.
         max_disp: pixels with ``gt >= max_disp`` are excluded; ``None`` keeps all.
+        min_valid_share: an image whose evaluated pixels are fewer than this share of its
+            pixels with ground truth (``valid``, finite, ``gt > 0``) is not evaluated (count 0,
+            so every reduction skips it): GwcNet's SceneFlow test uses 0.1 (its
+            ``utils/metrics.py``), which needs ``valid`` to keep the pixels ``gt >=
+            max_disp`` (the data's ``max_disp_valid: null``). 0 evaluates every image.
 
     Returns:
         ``(sums, counts)``: ``sums[name]`` is ``[B]`` (error sum for ``epe``, outlier count for
@@ -73,8 +83,12 @@ def per_image_metrics(
         )
     pred, gt = pred.float(), gt.float()
     mask = valid.bool() & torch.isfinite(gt)
+    known = mask & (gt > 0)
     if max_disp is not None:
         mask = mask & (gt < max_disp)
+    if min_valid_share > 0:
+        enough = mask.sum(dim=(1, 2)) >= min_valid_share * known.sum(dim=(1, 2))
+        mask = mask & enough[:, None, None]
     gt_safe = torch.where(mask, gt, torch.zeros_like(gt))
     # A non-finite prediction is an unbounded error: an outlier at every threshold and an
     # infinite EPE (a NaN error would fail every ``err > N`` and count as an inlier).
@@ -111,6 +125,7 @@ def disparity_metrics(
     valid: Tensor,
     max_disp: float | None = 192,
     reduction: str = "per_image",
+    min_valid_share: float = 0.0,
 ) -> dict[str, Tensor]:
     """EPE, bad-1/2/3 and D1 on ``valid & gt < max_disp``.
 
@@ -121,6 +136,7 @@ def disparity_metrics(
         reduction: ``"per_image"`` (mean over images of per-image values, the reported
             number), ``"pooled"`` (all pixels weighted equally) or ``"outliers_pooled"``
             (EPE per image, the others pooled: IGEV-Stereo's SceneFlow / KITTI evaluation).
+        min_valid_share: see :func:`per_image_metrics` (GwcNet's SceneFlow test: 0.1).
 
     Returns:
         ``{"epe": px, "bad1": %, "bad2": %, "bad3": %, "d1": %}`` as 0-d tensors; NaN when no
@@ -133,7 +149,7 @@ def disparity_metrics(
         >>> round(m["epe"].item(), 3), m["bad1"].item(), m["bad3"].item()
         (1.375, 50.0, 25.0)
     """
-    sums, counts = per_image_metrics(pred, gt, valid, max_disp)
+    sums, counts = per_image_metrics(pred, gt, valid, max_disp, min_valid_share)
     return _finish(sums, counts, reduction)
 
 
@@ -165,11 +181,18 @@ class DisparityMetrics(Metric):
 
     full_state_update = False
 
-    def __init__(self, max_disp: float | None = 192, reduction: str = "per_image", **kwargs):
+    def __init__(
+        self,
+        max_disp: float | None = 192,
+        reduction: str = "per_image",
+        min_valid_share: float = 0.0,
+        **kwargs: Any,
+    ):
         super().__init__(**kwargs)
         _check_reduction(reduction)
         self.max_disp = max_disp
         self.reduction = reduction
+        self.min_valid_share = float(min_valid_share)
         # One entry per image; "cat" gathers every rank's rows at compute time.
         for name in METRIC_NAMES:
             self.add_state(f"sum_{name}", default=[], dist_reduce_fx="cat")
@@ -186,7 +209,7 @@ class DisparityMetrics(Metric):
             index: ``[B]`` dataset position of each image; an image seen again under the same
                 index (on any rank) is counted once. ``None``: never merged.
         """
-        sums, counts = per_image_metrics(pred, gt, valid, self.max_disp)
+        sums, counts = per_image_metrics(pred, gt, valid, self.max_disp, self.min_valid_share)
         if index is None:
             index = torch.full(counts.shape, -1, dtype=torch.long, device=counts.device)
         index = torch.as_tensor(index, dtype=torch.long, device=counts.device).reshape(-1)

@@ -81,6 +81,9 @@ class StereoLitModule(pl.LightningModule):
         eval_max_disp: metrics are computed on ``valid & gt < eval_max_disp``.
         eval_reduction: how per-image metrics become a set's
             (:data:`~icg_lightning.metrics.REDUCTIONS`; ``protocol.reduction``).
+        eval_min_valid_share: images with fewer evaluated pixels than this share of their
+            ground truth are skipped (``protocol.min_valid_share``; GwcNet's SceneFlow test:
+            0.1; :func:`~icg_lightning.metrics.per_image_metrics`).
         eval_pad_multiple: validation/test inputs are padded to this multiple (replicate).
         image_log_every_n_steps: TensorBoard pictures every N training steps (0: never).
         grad_ratio_every_n_steps: every N training steps, log for each enabled ICG term the
@@ -101,6 +104,7 @@ class StereoLitModule(pl.LightningModule):
         eval_max_disp: float = 192,
         eval_reduction: str = "per_image",
         eval_pad_multiple: int = 32,
+        eval_min_valid_share: float = 0.0,
         image_log_every_n_steps: int = 200,
         grad_ratio_every_n_steps: int = 50,
         stream_record_batches: int = 3,
@@ -127,6 +131,7 @@ class StereoLitModule(pl.LightningModule):
         self.eval_max_disp = eval_max_disp
         self.eval_reduction = eval_reduction
         self.eval_pad_multiple = eval_pad_multiple
+        self.eval_min_valid_share = eval_min_valid_share
         self.image_log_every_n_steps = image_log_every_n_steps
         if grad_ratio_every_n_steps < 0:
             raise ValueError(
@@ -299,7 +304,9 @@ class StereoLitModule(pl.LightningModule):
     def _metric(self, store: nn.ModuleDict, key: str) -> DisparityMetrics:
         if key not in store:
             store[key] = DisparityMetrics(
-                max_disp=self.eval_max_disp, reduction=self.eval_reduction
+                max_disp=self.eval_max_disp,
+                reduction=self.eval_reduction,
+                min_valid_share=self.eval_min_valid_share,
             ).to(self.device)
         return store[key]
 

@@ -18,7 +18,7 @@ import torch.nn.functional as F
 
 from .geometry import with_shift
 
-__all__ = ["Compose", "RandomCrop", "CenterCrop", "PadTo", "crop_sample"]
+__all__ = ["Compose", "RandomCrop", "CenterCrop", "BottomRightCrop", "PadTo", "crop_sample"]
 
 IMAGE_KEYS = ("left", "right")
 
@@ -106,6 +106,22 @@ class CenterCrop:
 
     def __repr__(self) -> str:
         return f"CenterCrop({self.height}, {self.width})"
+
+
+class BottomRightCrop:
+    """The last ``height`` rows and ``width`` columns: GwcNet's SceneFlow test input (its
+    ``datasets/sceneflow_dataset.py`` crops each 540x960 test pair to the bottom-right 512x960,
+    dropping the top 28 rows)."""
+
+    def __init__(self, height: int, width: int) -> None:
+        self.height, self.width = int(height), int(width)
+
+    def __call__(self, sample: dict) -> dict:
+        h, w = _check_fits(sample, self.height, self.width, "BottomRightCrop")
+        return crop_sample(sample, h - self.height, w - self.width, self.height, self.width)
+
+    def __repr__(self) -> str:
+        return f"BottomRightCrop({self.height}, {self.width})"
 
 
 class PadTo:
