@@ -6,7 +6,9 @@ _target_: icg_lightning.teachers.SuperPointLightGlue
 superpoint_weights: ${paths.root_dir}/weights/superpoint_v1.pth
 # Path to superpoint_lightglue.pth.
 lightglue_weights: ${paths.root_dir}/weights/superpoint_lightglue.pth
-# K: keypoints kept per image (highest scores); every image is padded to K.
+# K: keypoints kept per image (highest scores); every image is padded to K. The paper gives
+# no K; 512 scales the 1024 of magicleap's match_pairs.py (at 640x480) to a 256x512 crop
+# (0.43 of its area: about 440), and equals the packaged teacher's (aliked_lightglue.yaml).
 max_keypoints: 512
 # SuperPoint keypoint threshold (reference: 0.005).
 detection_threshold: 0.005
