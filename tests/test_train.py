@@ -20,7 +20,7 @@ from icg_lightning.eval import evaluate
 from icg_lightning.export import export_network
 from icg_lightning.module import StereoLitModule
 from icg_lightning.provenance import write_run_info
-from icg_lightning.train import checkpoint_to_resume, train
+from icg_lightning.train import build, checkpoint_to_resume, pairs_trained_on, train
 
 
 @pytest.mark.parametrize("model", ["gwcnet_cpu", "igev_cpu"])
@@ -118,6 +118,20 @@ def test_checkpoint_to_resume_reads_the_file_and_resumes_a_requeued_slurm_job(tm
     broken.write_bytes(last.read_bytes()[:40])
     with pytest.raises(CheckpointError, match=r"cannot read checkpoint .*broken.ckpt"):
         checkpoint_to_resume(OmegaConf.create({"ckpt_path": str(broken)}), tmp_path, {})
+
+
+def test_a_test_set_that_holds_training_pairs_is_counted(tmp_path, data_dir):
+    # data=kitti15 tests on every training pair (split all): the figures are not held out
+    held_out = compose_config("train", [*TINY_SYNTHETIC], tmp_path, data_dir)
+    datamodule, _ = build(held_out)
+    datamodule.prepare_data()
+    assert pairs_trained_on(datamodule) == {}
+    same = compose_config(
+        "train", [*TINY_SYNTHETIC, "data.val_dataset.split=train"], tmp_path, data_dir
+    )
+    datamodule, _ = build(same)
+    datamodule.prepare_data()
+    assert list(pairs_trained_on(datamodule).values()) == [6]  # the 6 training pairs
 
 
 def test_a_resumed_sitting_keeps_the_earlier_sittings_run_info(tmp_path):

@@ -29,6 +29,7 @@ from torch import nn
 
 from icg_lightning.callbacks import LAST_NAME, find_last_checkpoint
 from icg_lightning.checkpoints import load_checkpoint, network_state_dict
+from icg_lightning.data.verify import dataset_files
 from icg_lightning.provenance import write_run_info
 from icg_lightning.teacher_cache import fill_for_training, teacher_settings
 from icg_lightning.utils import (
@@ -250,6 +251,28 @@ def weights_to_test(cfg: DictConfig, trainer: pl.Trainer) -> str | None:
     return best or None
 
 
+def pairs_trained_on(datamodule: pl.LightningDataModule) -> dict[str, int]:
+    """How many pairs of each test set the training set holds too (by the left image's file).
+
+    ``data=kitti15`` / ``kitti12`` test on every training pair (``split: all``: the
+    cross-domain protocol of a SceneFlow model), so a network trained on them is tested
+    partly on its training pairs; ``train`` warns with these counts. Only a
+    :class:`~icg_lightning.data.datamodule.StereoDataModule` with train and test sets is
+    looked at, and only datasets that name their files are counted.
+    """
+    factories = getattr(datamodule, "factories", None)
+    if not factories or factories.get("train") is None or factories.get("test") is None:
+        return {}
+
+    def lefts(dataset) -> set[Path]:
+        files = dataset_files(dataset) or []
+        return {Path(f["left"]).resolve() for f in files if "left" in f}
+
+    trained = lefts(datamodule._get("train")["train"])
+    overlap = {name: len(lefts(ds) & trained) for name, ds in datamodule._get("test").items()}
+    return {name: count for name, count in overlap.items() if count}
+
+
 @task_wrapper
 def train(cfg: DictConfig) -> dict[str, Any]:
     """Fit and test according to ``cfg``; returns the collected metrics."""
@@ -296,6 +319,16 @@ def train(cfg: DictConfig) -> dict[str, Any]:
             module.load_state_dict(state)
         elif cfg.get("train", True):
             log.info("testing the final weights of training")
+        if cfg.get("train", True):
+            for name, count in pairs_trained_on(datamodule).items():
+                log.warning(
+                    "the test set %s holds %d pairs the network trained on: its figures are not "
+                    "of held-out pairs (KITTI: data.test_dataset.split=val "
+                    "+data.test_dataset.val_ids=gwcnet tests the frames training holds out; "
+                    "the fine-tuning experiments use data=kitti_mix)",
+                    name,
+                    count,
+                )
         # the data module just trained on is tested first, not built again
         # every process tests, each on the device it trained on; rank 0 writes
         test_kwargs = eval_trainer_kwargs(cfg, device=trainer.strategy.root_device)
