@@ -83,11 +83,11 @@ def per_image_metrics(
         )
     pred, gt = pred.float(), gt.float()
     mask = valid.bool() & torch.isfinite(gt)
-    known = mask & (gt > 0)
+    known = (mask & (gt > 0)).sum(dim=(1, 2)) if min_valid_share > 0 else None
     if max_disp is not None:
         mask = mask & (gt < max_disp)
-    if min_valid_share > 0:
-        enough = mask.sum(dim=(1, 2)) >= min_valid_share * known.sum(dim=(1, 2))
+    if known is not None:
+        enough = mask.sum(dim=(1, 2)) >= min_valid_share * known
         mask = mask & enough[:, None, None]
     gt_safe = torch.where(mask, gt, torch.zeros_like(gt))
     # A non-finite prediction is an unbounded error: an outlier at every threshold and an

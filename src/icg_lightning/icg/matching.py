@@ -191,12 +191,16 @@ def batched_ground_truth(
     # A left keypoint without valid GT (SceneFlow's d >= 192, a hole) warps to an unknown point
     # of the half-line (x - d, y + shift), d >= 0. A right keypoint within unmatched_tol of that
     # half-line may be its partner, so it is not proven unmatched.
+    # The [B, K, N] distances only when there is such a keypoint (the synthetic set has GT
+    # everywhere: every training step of the embedded default skips them).
     unknown = mask_l & ~labelled  # [B, K]
-    row_gap = kpts_r[..., 1][:, None, :] - (kpts_l[..., 1] + shift)[:, :, None]  # [B, K, N]
-    past_end = (kpts_r[..., 0][:, None, :] - kpts_l[..., 0][:, :, None]).clamp(min=0)
-    to_half_line = torch.hypot(row_gap, past_end.to(row_gap.dtype))
-    maybe_partner = unknown[:, :, None] & (to_half_line <= unmatched_tol)
-    unmatched_r = mask_r & ~reached & ~maybe_partner.any(dim=1) & dense_t[:, None]
+    unmatched_r = mask_r & ~reached & dense_t[:, None]
+    if unknown.any():
+        row_gap = kpts_r[..., 1][:, None, :] - (kpts_l[..., 1] + shift)[:, :, None]  # [B, K, N]
+        past_end = (kpts_r[..., 0][:, None, :] - kpts_l[..., 0][:, :, None]).clamp(min=0)
+        to_half_line = torch.hypot(row_gap, past_end.to(row_gap.dtype))
+        maybe_partner = unknown[:, :, None] & (to_half_line <= unmatched_tol)
+        unmatched_r = unmatched_r & ~maybe_partner.any(dim=1)
 
     target = torch.zeros(b, k + 1, n + 1, dtype=torch.bool, device=device)
     rows = torch.arange(k, device=device)[None].expand(b, k)
