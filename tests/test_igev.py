@@ -242,6 +242,60 @@ def test_frozen_batchnorm(tiny_net):
     assert not any(m.training for m in net.eval().modules())
 
 
+def test_batchnorm_stays_frozen_through_a_lightning_fit(tmp_path):
+    """Lightning (>= 2.2) does not call ``.train()`` when fitting, so the freeze must hold from
+    the constructor on: one fitted step leaves every 2-D BatchNorm's statistics unchanged, while
+    the 3-D ones (trained in the official recipe) move. Fails on a network that froze only in
+    ``train()``."""
+    import lightning.pytorch as pl
+
+    torch.manual_seed(0)
+    net = IGEVStereo(**TINY_KW)
+    assert not any(m.training for m in net.modules() if isinstance(m, nn.BatchNorm2d))
+    before = {k: v.clone() for k, v in net.state_dict().items() if "running_mean" in k}
+    disp = torch.rand(1, 64, 64) * 20 + 1
+    sample = {"left": torch.rand(3, 64, 64), "right": torch.rand(3, 64, 64), "disp": disp,
+              "valid": torch.ones_like(disp, dtype=torch.bool)}
+    trainer = pl.Trainer(max_steps=1, accelerator="cpu", logger=False, enable_checkpointing=False,
+                         enable_progress_bar=False, enable_model_summary=False,
+                         default_root_dir=tmp_path)
+    module = StereoLitModule(net, optimizer=lambda params: torch.optim.SGD(params, lr=1e-3))
+    trainer.fit(module, train_dataloaders=torch.utils.data.DataLoader([sample]))
+    after = net.state_dict()
+    moved = {k for k, v in before.items() if not torch.equal(v, after[k])}
+    bn3d = {f"{n}.running_mean" for n, m in net.named_modules() if isinstance(m, nn.BatchNorm3d)}
+    assert moved and moved <= bn3d
+    assert after["feature.backbone.bn1.num_batches_tracked"] == 0
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_fewer_gru_layers_leave_no_trainable_parameter_without_gradient(layers):
+    """DDP stops at the second step on a trainable parameter that got no gradient; the levels
+    that fewer GRU layers skip keep their keys (official checkpoints map) but are not trained."""
+    torch.manual_seed(0)
+    net = IGEVStereo(**TINY_KW, n_gru_layers=layers).train()
+    left, right = torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)
+    gt = torch.rand(1, 1, 64, 64) * 20 + 1
+    net.disparity_loss(net(left, right), gt, torch.ones_like(gt, dtype=torch.bool)).backward()
+    missing = [n for n, p in net.named_parameters() if p.requires_grad and p.grad is None]
+    assert missing == []
+    frozen = {n.split(".")[0] + "." + n.split(".")[1]
+              for n, p in net.named_parameters() if not p.requires_grad}
+    expected = {"cnet.layer5", "cnet.outputs16", "update_block.gru16", "cost_agg.conv1_up"}
+    if layers == 1:
+        expected |= {"cnet.layer4", "cnet.outputs08", "update_block.gru08"}
+    assert frozen == expected
+    # only the per-level context convolutions are built per layer, as in the official code
+    three = set(IGEVStereo(**TINY_KW).state_dict())
+    assert {k.split(".")[0] for k in three ^ set(net.state_dict())} == {"context_zqr_convs"}
+
+
+@pytest.mark.parametrize("option", ["train_iters", "valid_iters"])
+def test_iteration_counts_below_one_are_refused(option):
+    with pytest.raises(ValueError, match=f"{option} must be at least 1 GRU iteration, got 0"):
+        IGEVStereo(**{**TINY_KW, option: 0})
+
+
 def test_geometry_lookup_and_upsample():
     torch.manual_seed(0)
     f1, f2 = torch.randn(1, 4, 2, 8), torch.randn(1, 4, 2, 8)

@@ -138,7 +138,8 @@ class IGEVStereo(nn.Module):
         hidden_dims: hidden (= context) channels per level; all equal, as the official model's
             indexing requires.
         backbone_weights: local timm ``mobilenetv2_100`` checkpoint, or ``None`` for random init.
-        freeze_bn: keep ``BatchNorm2d`` layers in eval mode in training (official recipe).
+        freeze_bn: keep ``BatchNorm2d`` layers in eval mode in training (official recipe), from
+            construction on and again after every ``train()``.
         compile: ``torch.compile`` this network's ``features`` and ``decode`` for training
             (``model.compile=true``; ``train.apply_fast_paths`` does it, as for
             ``fast.compile``). Only recorded here (``compile_requested``): the constructed network
@@ -175,6 +176,9 @@ class IGEVStereo(nn.Module):
             raise ValueError(f"hidden_dims must be three equal values, got {hidden_dims}")
         if n_gru_layers not in (1, 2, 3):
             raise ValueError(f"n_gru_layers must be 1, 2 or 3, got {n_gru_layers}")
+        for option, value in (("train_iters", train_iters), ("valid_iters", valid_iters)):
+            if int(value) < 1:
+                raise ValueError(f"{option} must be at least 1 GRU iteration, got {value}")
         self.max_disp = max_disp
         self.train_iters = train_iters
         self.valid_iters = valid_iters
@@ -215,6 +219,17 @@ class IGEVStereo(nn.Module):
         self.frozen_bn_names = tuple(
             name for name, m in self.named_modules() if isinstance(m, nn.BatchNorm2d)
         )
+        # Levels that fewer than three GRU layers never run keep their official keys (so
+        # checkpoints still map), but take no gradient: DDP (find_unused_parameters=False) stops at
+        # the second step on a trainable parameter that got none.
+        for unused in self._unused_levels():
+            unused.requires_grad_(False)
+        # Frozen from the start, not only in `train()`: Lightning (>= 2.2) no longer calls
+        # `.train()` when fitting, so a network built in training mode would otherwise update
+        # its BatchNorm statistics for the whole run (Lightning then warns that these layers are
+        # in eval mode at the start of training: here that is the recipe).
+        if freeze_bn:
+            self.freeze_bn()
         if backbone_weights is not None:
             load_timm_weights(self.feature.backbone, backbone_weights)
         else:
@@ -222,6 +237,16 @@ class IGEVStereo(nn.Module):
                 "IGEVStereo: no backbone_weights given, MobileNetV2 starts from random weights; "
                 "accuracy will be lower than with timm's ImageNet weights (model.backbone_weights)"
             )
+
+    def _unused_levels(self) -> list[nn.Module]:
+        """The 1/8 and 1/16 parts that ``n_gru_layers`` below 3 leaves out of the forward."""
+        cnet, update = self.cnet, self.update_block
+        unused = []
+        if self.n_gru_layers < 3:
+            unused += [cnet.layer5, cnet.outputs16, update.gru16]
+        if self.n_gru_layers < 2:
+            unused += [cnet.layer4, cnet.outputs08, update.gru08]
+        return unused
 
     def freeze_bn(self) -> None:
         """Put every layer built as a ``BatchNorm2d`` in eval mode (running statistics used, not
