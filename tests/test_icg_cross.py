@@ -362,3 +362,29 @@ def test_sinkhorn_forward_in_place_and_general_paths_equal_the_plain_loop():
         got = SinkhornPotentials.apply(c, log_mu, log_nu, 7)
         want = _unrolled_potentials(c, log_mu, log_nu, 7)
         assert all(torch.equal(a, b) for a, b in zip(got, want))
+
+
+@pytest.mark.parametrize("empty", ["left", "both"])
+def test_per_image_attention_gives_every_parameter_a_gradient_like_the_padded_one(empty):
+    # A whole side of the batch without keypoints: the padded call still reaches every
+    # projection (with zero gradients); the per-image path must too, or Adam, which skips a
+    # parameter whose gradient is None but steps one whose gradient is 0, trains the two apart.
+    torch.manual_seed(0)
+    dec = make_cross_decoder(8, 2, dim=16, num_heads=2)
+    fl, fr, kl, kr, ml, mr, sl, sr = _inputs()
+    ml[:] = False
+    if empty == "both":
+        mr[:] = False
+    without = {}
+    for per_image in (True, False):
+        dec.per_image_attention = per_image
+        dec.zero_grad(set_to_none=True)
+        log_p = dec(fl, fr, kl, kr, ml, mr, 4, sl, sr)
+        finite = torch.isfinite(log_p)
+        log_p[finite].sum().backward()
+        without[per_image] = [n for n, q in dec.named_parameters() if q.grad is None]
+        grads = {n: q.grad.clone() for n, q in dec.named_parameters() if q.grad is not None}
+        without[(per_image, "grads")] = grads
+    assert without[True] == without[False]
+    for name, want in without[(False, "grads")].items():
+        assert torch.allclose(without[(True, "grads")][name], want, atol=1e-6), name

@@ -210,3 +210,18 @@ def test_a_point_the_shift_moves_above_the_right_image_is_unmatched():
         low, seen - torch.tensor([0.0, 2.0]), disp, valid, right_shift_y=2.0, dense=False
     )
     assert unmatched_l.tolist() == [0]
+
+
+def test_distances_are_exact_at_full_frame_coordinates():
+    # Right keypoints 1.99 px from where the left ones are seen (tolerance 2 px), at KITTI
+    # coordinates: torch.cdist's matrix-product form (taken above 25 points) errs by up to 0.03 px
+    # here and lost 2 of the 64 matches; the exact differences keep all of them.
+    torch.manual_seed(0)
+    xs = torch.arange(64, dtype=torch.float32) * 18 + 30
+    kl = torch.stack([xs, torch.randint(300, 370, (64,)).float()], -1)[None]
+    kr = kl.clone()
+    kr[..., 0] = kl[..., 0] - 10 + 1.99
+    disp = torch.full((1, 1, 375, 1242), 10.0)
+    mask = torch.ones(1, 64, dtype=torch.bool)
+    target = batched_ground_truth(kl, kr, mask, mask, disp, torch.ones_like(disp, dtype=torch.bool))
+    assert torch.equal(target[0, :-1, :-1], torch.eye(64, dtype=torch.bool))

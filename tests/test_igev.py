@@ -254,11 +254,21 @@ def test_batchnorm_stays_frozen_through_a_lightning_fit(tmp_path):
     assert not any(m.training for m in net.modules() if isinstance(m, nn.BatchNorm2d))
     before = {k: v.clone() for k, v in net.state_dict().items() if "running_mean" in k}
     disp = torch.rand(1, 64, 64) * 20 + 1
-    sample = {"left": torch.rand(3, 64, 64), "right": torch.rand(3, 64, 64), "disp": disp,
-              "valid": torch.ones_like(disp, dtype=torch.bool)}
-    trainer = pl.Trainer(max_steps=1, accelerator="cpu", logger=False, enable_checkpointing=False,
-                         enable_progress_bar=False, enable_model_summary=False,
-                         default_root_dir=tmp_path)
+    sample = {
+        "left": torch.rand(3, 64, 64),
+        "right": torch.rand(3, 64, 64),
+        "disp": disp,
+        "valid": torch.ones_like(disp, dtype=torch.bool),
+    }
+    trainer = pl.Trainer(
+        max_steps=1,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=tmp_path,
+    )
     module = StereoLitModule(net, optimizer=lambda params: torch.optim.SGD(params, lr=1e-3))
     trainer.fit(module, train_dataloaders=torch.utils.data.DataLoader([sample]))
     after = net.state_dict()
@@ -279,8 +289,11 @@ def test_fewer_gru_layers_leave_no_trainable_parameter_without_gradient(layers):
     net.disparity_loss(net(left, right), gt, torch.ones_like(gt, dtype=torch.bool)).backward()
     missing = [n for n, p in net.named_parameters() if p.requires_grad and p.grad is None]
     assert missing == []
-    frozen = {n.split(".")[0] + "." + n.split(".")[1]
-              for n, p in net.named_parameters() if not p.requires_grad}
+    frozen = {
+        n.split(".")[0] + "." + n.split(".")[1]
+        for n, p in net.named_parameters()
+        if not p.requires_grad
+    }
     expected = {"cnet.layer5", "cnet.outputs16", "update_block.gru16", "cost_agg.conv1_up"}
     if layers == 1:
         expected |= {"cnet.layer4", "cnet.outputs08", "update_block.gru08"}

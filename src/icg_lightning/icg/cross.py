@@ -118,7 +118,8 @@ def normalize_keypoints(keypoints: Tensor, height: int, width: int) -> Tensor:
 
 
 class KeypointEncoder(nn.Module):
-    """MLP ``[x, y(, score)] -> dim`` (SuperGlue's widths 32, 64, then ``dim``).
+    """MLP ``[x, y(, score)] -> dim``: widths 32, 64, then ``dim`` (a shortened form of SuperGlue's
+    32, 64, 128, 256, then its descriptor size).
 
     Shape:
         ``[B, K, in_dim] -> [B, K, dim]``.
@@ -267,21 +268,30 @@ class AttentionBlock(nn.Module):
     def _attend_per_image(self, q: Tensor, kv: Tensor, tokens: ViewTokens, cross: bool) -> Tensor:
         """``[P, dim]`` messages, one unmasked attention call per image on views of the packed
         ``q`` ``[P, dim]`` and ``kv`` ``[P, 2 dim]``. An image whose source has no keypoint gets
-        zero messages, as in the padded form (uniform attention over zeroed padding)."""
+        zero messages, as in the padded form (uniform attention over zeroed padding).
+
+        When an image is skipped so, the result is tied to ``q`` and ``kv`` by a zero term: with a
+        whole side of the batch empty the projections would otherwise get a gradient of None,
+        where the padded call gives them 0, and Adam (which skips None but steps on 0) would
+        train the two paths apart."""
         heads, d = self.num_heads, q.shape[-1]
         queries, sources = q.split(tokens.counts), kv.split(tokens.counts)
-        messages = []
+        messages, skipped = [], False
         for image, query in enumerate(queries):
             n = len(query)
             source = sources[tokens.source(image, cross)]
             if not n or not len(source):
                 messages.append(query.new_zeros(n, d))
+                skipped = True
                 continue
             key, value = source.view(1, len(source), 2, heads, d // heads).permute(2, 0, 3, 1, 4)
             query = query.view(1, n, heads, d // heads).transpose(1, 2)
             message = F.scaled_dot_product_attention(query, key, value)  # [1, heads, n, d/heads]
             messages.append(message[0].transpose(0, 1).reshape(n, d))
-        return torch.cat(messages)
+        out = torch.cat(messages)
+        if skipped and torch.is_grad_enabled():
+            out = out + 0.0 * (q.sum() + kv.sum())
+        return out
 
 
 def make_cross_decoder(

@@ -172,7 +172,13 @@ def batched_ground_truth(
     candidate = labelled & ~occluded & ~leaves
 
     inf = torch.tensor(float("inf"), dtype=kpts_l.dtype, device=device)
-    dist = torch.cdist(warped, kpts_r.to(kpts_l.dtype)) if k and n else warped.new_zeros(b, k, n)
+    # Exact differences, not the matrix-product form torch.cdist takes above 25 points: in float32
+    # that form errs by up to 0.4 px at full-frame coordinates, near the tolerances themselves.
+    dist = (
+        torch.cdist(warped, kpts_r.to(kpts_l.dtype), compute_mode="donot_use_mm_for_euclid_dist")
+        if k and n
+        else warped.new_zeros(b, k, n)
+    )
     dist = torch.where(candidate[:, :, None] & mask_r[:, None, :], dist, inf)
     # One sentinel column / row of +inf so that argmin is defined even with no keypoints.
     dist_c = torch.cat([dist, inf.expand(b, k, 1)], dim=2)
