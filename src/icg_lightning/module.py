@@ -180,7 +180,10 @@ class StereoLitModule(pl.LightningModule):
         """
         teacher = self.teacher
         if next(teacher.parameters(), torch.empty(0)).device != left.device:
-            teacher.to(left.device)
+            # Outside inference mode (a stand-alone `trainer.validate` runs its steps inside it):
+            # parameters moved there would become inference tensors for good.
+            with torch.inference_mode(False):
+                teacher.to(left.device)
         with torch.inference_mode():
             out = teacher(left, right)
         return {k: v.clone() if isinstance(v, Tensor) else v for k, v in out.items()}

@@ -184,7 +184,7 @@ def weighted_rows(columns: Tensor, weights: Tensor, table: Tensor) -> Tensor:
     Motorcycle crops) took 1.9-2.1 against 6.7-6.8 ms (AMD EPYC, one process, medians), the
     CSR product paying for a zero-filled output and a layout copy.
     """
-    return F.embedding_bag(columns, table, per_sample_weights=weights, mode="sum")
+    return F.embedding_bag(columns, table, per_sample_weights=weights.to(table.dtype), mode="sum")
 
 
 def _source_pixels(dst: Tensor, size_in: int, size_out: int) -> tuple[Tensor, Tensor, Tensor]:

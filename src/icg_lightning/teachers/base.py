@@ -59,7 +59,8 @@ class Teacher(nn.Module):
     Frozen means: every parameter has ``requires_grad=False``, the module is always in eval mode
     (``train()`` is a no-op, so Lightning putting the LightningModule in training mode cannot
     switch on BatchNorm statistics updates), the forward runs under ``torch.no_grad()`` with
-    autocast off, in float32. ``no_grad`` rather than ``inference_mode``: the keypoints are the
+    autocast off, in float32 (in float64 after ``.double()``, for a reference; an input of
+    another dtype is cast to the teacher's). ``no_grad`` rather than ``inference_mode``: the keypoints are the
     sampling grid of the student's descriptors, and inference tensors cannot be saved for backward.
 
     Every image is padded to ``K = max_keypoints`` keypoints (not to the batch maximum) so the
@@ -179,9 +180,13 @@ class Teacher(nn.Module):
             )
         b, _, height, width = left.shape
         with torch.no_grad(), torch.autocast(left.device.type, enabled=False):
-            images = self.prepare(torch.cat([left, right]).float())
+            # the teacher's own dtype: float32 as built, float64 after `.double()` (a reference)
+            dtype = next(self.parameters(), left.new_empty(0, dtype=torch.float32)).dtype
+            images = self.prepare(torch.cat([left, right]).to(dtype))
             size = (images.shape[-2], images.shape[-1])
-            scale = left.new_tensor([width / size[1], height / size[0]])
+            # float32 whatever the input's dtype: a bfloat16 scale (1.9902 -> 1.9922) moves
+            # keypoints by about 1 px at the right border of a full frame.
+            scale = torch.tensor([width / size[1], height / size[0]], device=left.device)
             feats = [self.select(f, scale, height, width) for f in self.detect(images)]
             out = self.pack(feats[:b], "l", scale, height, width)
             out.update(self.pack(feats[b:], "r", scale, height, width))

@@ -6,7 +6,9 @@ layer's rows and stacks two layers that read the same input; ALIKED's plain bloc
 first call and kept, keyed by the layer that owns them (weakly: they go with the teacher), and
 made again when one of the source parameters is replaced or changed in place: ``load_state_dict``
 copies into the parameters (their version counters move), ``.to`` or ``.double()`` replaces them
-(their storage changes).
+(their storage changes). A change through ``.data`` (``p.data.mul_()``) is not seen: ``.data``
+has a version counter of its own. Parameters made under ``torch.inference_mode`` track no version
+at all; their stamp is their storage alone.
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _stamp(tensors: list[Tensor]) -> tuple:
-    return tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
+    return tuple(
+        (t.data_ptr(), 0 if t.is_inference() else t._version, t.dtype, t.device) for t in tensors
+    )
 
 
 def derived(

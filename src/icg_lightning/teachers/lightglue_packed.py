@@ -122,9 +122,9 @@ def packed_log_assignments(
         for layer in matcher.transformers:
             desc = _self_block(layer.self_attn, desc, encoding, segment)
             desc = _cross_block(layer.cross_attn, desc, segment, pairs)
-    desc = desc.float()
-
     assignment = matcher.log_assignment[-1]
+    desc = desc.to(assignment.final_proj.weight.dtype)  # back from bfloat16 (bf16-mixed)
+
     mdesc = assignment.final_proj(desc)[0]
     mdesc = mdesc / mdesc.shape[-1] ** 0.25
     z = assignment.matchability(desc)[0]
