@@ -1,6 +1,7 @@
 """StereoDataModule from the real data configs: batches follow the contract, clear errors."""
 
 import functools
+import logging
 from pathlib import Path
 
 import pytest
@@ -136,3 +137,24 @@ def test_compose_and_random_crop_are_seeded():
     top, left = a["meta"]["crop"].tolist()  # offsets add up into the original frame
     assert torch.equal(a["disp"], sample["disp"][:, top : top + 4, left : left + 6])
     assert a["meta"]["size"].tolist() == [10, 12]
+
+
+def test_each_rank_takes_its_own_loader_state_back(caplog):
+    from icg_lightning.data.datamodule import rank_loader_state, use_rank_loader_state
+
+    saved = {"train_loader": "r0", "train_loader_per_rank": ["r0", "r1"], "epoch": 1}
+    assert [rank_loader_state(saved, r, 2) for r in (0, 1)] == ["r0", "r1"]
+    single = {"train_loader": "only"}
+    assert rank_loader_state(single, 0, 1) == "only"
+    with caplog.at_level(logging.WARNING):
+        assert [rank_loader_state(single, r, 2) for r in (0, 1)] == ["only", None]
+    assert "not of 2 ranks: rank 0 resumes its stream" in caplog.text
+    # Lightning's own copy, loaded into a run resumed inside an epoch, becomes this rank's
+    checkpoint = {
+        "StereoDataModule": saved,
+        "loops": {"fit_loop": {"state_dict": {"combined_loader": ["r0"]}}},
+    }
+    use_rank_loader_state(checkpoint, 1, 2)
+    assert checkpoint["loops"]["fit_loop"]["state_dict"]["combined_loader"] == ["r1"]
+    use_rank_loader_state(checkpoint, 0, 1)  # one process: left as Lightning saved it
+    assert checkpoint["loops"]["fit_loop"]["state_dict"]["combined_loader"] == ["r1"]

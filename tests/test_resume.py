@@ -220,3 +220,44 @@ def test_find_last_checkpoint_newest_and_message(tmp_path):
     assert find_last_checkpoint(tmp_path) == new
     with pytest.raises(ValueError, match="every_n_train_steps"):
         LastCheckpoint(tmp_path, every_n_train_steps=-1)
+
+
+@pytest.mark.slow
+def test_two_process_run_resumed_at_an_epoch_end_trains_as_if_uninterrupted(tmp_path, data_dir):
+    """DDP on 2 gloo processes with loader workers and random crops: a run of one epoch,
+    resumed for a second, ends with the weights of a run of two epochs. Before 2026-12-22
+    every rank resumed rank 0's loader state and drew the first epoch's order again."""
+    common = [
+        *TINY_SYNTHETIC,
+        "data.prepare.num_train=12",
+        "data.num_workers=2",
+        "data.train_dataset.transform.height=48",
+        "data.train_dataset.transform.width=96",
+        "model=tiny_example",
+        "icg=none",
+        "teacher=none",
+        "seed=3",
+        "optim.scheduler=null",  # the same learning rates in a run of one or of two epochs
+        "trainer=ddp",
+        "trainer.accelerator=cpu",
+        "trainer.devices=2",
+        "trainer.precision=32-true",
+        "trainer.sync_batchnorm=false",
+        "trainer.max_steps=-1",
+        "trainer.limit_val_batches=0",
+        "test=false",
+        "logger=csv",
+        f"paths.data_dir={data_dir}",
+    ]
+    command = [sys.executable, "-m", "icg_lightning.train", *common]
+    _run([*command, "trainer.max_epochs=1", f"hydra.run.dir={tmp_path / 'first'}"])
+    first = tmp_path / "first" / "checkpoints" / "last.ckpt"
+    _run(
+        [*command, "trainer.max_epochs=2", f"ckpt_path={first}", f"hydra.run.dir={tmp_path / 'b'}"]
+    )
+    _run([*command, "trainer.max_epochs=2", f"hydra.run.dir={tmp_path / 'whole'}"])
+    resumed, whole = _final_state(tmp_path / "b"), _final_state(tmp_path / "whole")
+    assert resumed["step"] == whole["step"] == 6  # 12 pairs, 2 ranks of batch 2: 3 steps an epoch
+    assert resumed["weights"].keys() == whole["weights"].keys()
+    for name, value in whole["weights"].items():
+        assert torch.equal(resumed["weights"][name], value), name

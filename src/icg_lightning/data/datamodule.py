@@ -49,7 +49,7 @@ from typing import Any
 import lightning.pytorch as pl
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from torchdata.stateful_dataloader import StatefulDataLoader
 
 from icg_lightning.data.io import StereoFileError
@@ -96,6 +96,47 @@ class RandomStateDataset(Dataset):
         np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))
         version, internal, gauss_next = state["python"]
         random.setstate((version, tuple(internal), gauss_next))
+
+
+def _seed_process(seed: int) -> None:
+    """Seed this process's torch, NumPy and ``random`` generators."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
+def rank_loader_state(state: Mapping[str, Any], rank: int, world: int) -> Any:
+    """Rank ``rank``'s training loader state in a :meth:`StereoDataModule.state_dict`.
+
+    A checkpoint of a single-process run (or of another world size) has one state: rank 0
+    takes it, and the other ranks start their loaders fresh (a warning says the resumed
+    stream is not the one an uninterrupted run would draw).
+    """
+    per_rank = state.get("train_loader_per_rank")
+    if world == 1 and not per_rank:
+        return state.get("train_loader")
+    if per_rank is not None and len(per_rank) == world:
+        return per_rank[rank]
+    if rank == 0 and state.get("train_loader") is not None:
+        log.warning(
+            "the checkpoint holds the training loader state of %s, not of %d ranks: rank 0 "
+            "resumes its stream, the other ranks start theirs afresh",
+            f"{len(per_rank)} ranks" if per_rank else "one process",
+            world,
+        )
+    return state.get("train_loader") if rank == 0 else None
+
+
+def use_rank_loader_state(checkpoint: dict[str, Any], rank: int, world: int) -> None:
+    """Give Lightning's copy of the training loader state in ``checkpoint`` (the one it loads
+    into a run resumed inside an epoch, ``loops.fit_loop.state_dict.combined_loader``) this
+    rank's state from the data module's (:meth:`StereoDataModule.state_dict`), in place."""
+    module_state = checkpoint.get(StereoDataModule.__qualname__)
+    fit_loop = checkpoint.get("loops", {}).get("fit_loop", {}).get("state_dict", {})
+    if world == 1 or not module_state or "combined_loader" not in fit_loop:
+        return
+    state = rank_loader_state(module_state, rank, world)
+    fit_loop["combined_loader"] = [state] if state is not None else []
 
 
 class SkipCounter:
@@ -323,6 +364,7 @@ class StereoDataModule(pl.LightningDataModule):
         self._skips_reported = 0
         self._teacher_cache: tuple[Any, int] | None = None
         self._train_loader_state: dict[str, Any] | None = None
+        self._train_loader_epoch = 0  # under DDP: the sampler's epoch of the next loader
 
     # ----------------------------------------------------------------- resuming
     # Lightning gives the training loader its saved state back only in a run resumed inside an
@@ -331,10 +373,31 @@ class StereoDataModule(pl.LightningDataModule):
     # again, repeats the first epoch's order, and its new workers draw other crops. The data
     # module's own state, which Lightning saves with every checkpoint and gives back on every
     # resume, therefore holds the loader's state too, and the next training loader starts from
-    # it. Under DDP Lightning rebuilds the loader around its DistributedSampler, whose order
-    # follows the epoch anyway, and the rebuilt loader does not get this state.
+    # it.
+    #
+    # Under DDP every rank has a loader of its own (its shard, its workers' random states), but
+    # Lightning saves rank 0's objects only: every rank resumed from rank 0's loader state, so
+    # rank 1 drew rank 0's crops and batches from the wrong place. The state saved here is
+    # therefore gathered from every rank (``train_loader_per_rank``), and each rank takes its
+    # own back, here and in the copy Lightning restores inside an epoch
+    # (:func:`use_rank_loader_state`, from ``StereoLitModule.on_load_checkpoint``). The
+    # training loader under DDP also brings its own ``DistributedSampler`` (``seed``), so that
+    # an epoch's order is a function of (seed, epoch); Lightning would otherwise wrap the
+    # loader's random sampler, whose generator a rebuilt loader does not continue.
+    def _rank(self) -> tuple[int, int]:
+        """``(global rank, world size)`` of the trainer, ``(0, 1)`` without one."""
+        trainer = getattr(self, "trainer", None)
+        if trainer is None:
+            return 0, 1
+        return int(trainer.global_rank), int(trainer.world_size)
+
     def state_dict(self) -> dict[str, Any]:
-        """The training loader's state (``StatefulDataLoader``), or nothing outside training."""
+        """The training loader's state (``StatefulDataLoader``), or nothing outside training.
+
+        ``train_loader`` is rank 0's (this process's without DDP); under DDP
+        ``train_loader_per_rank`` lists every rank's, gathered here (Lightning saves a
+        checkpoint's states on every rank at once, then writes rank 0's).
+        """
         trainer = getattr(self, "trainer", None)
         fitting = trainer is not None and trainer.state.fn == "fit"  # the best one: validating
         loader = trainer.train_dataloader if fitting else None
@@ -345,11 +408,20 @@ class StereoDataModule(pl.LightningDataModule):
             # every batch of the epoch was drawn: the next iterator starts the next epoch (a
             # loader given this state unmarked would first finish the finished epoch, empty)
             state = {**state, "_iterator_finished": True}
-        return {"train_loader": state}
+        _, world = self._rank()
+        if world == 1 or not torch.distributed.is_initialized():
+            return {"train_loader": state}
+        states: list[Any] = [None] * world
+        torch.distributed.all_gather_object(states, state)
+        # the epoch whose order the loader draws, or after an epoch's last batch the next one
+        epoch = int(trainer.fit_loop.epoch_progress.current.processed)
+        return {"train_loader": states[0], "train_loader_per_rank": states, "epoch": epoch}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        """Keep a saved training loader state for the next :meth:`train_dataloader`."""
-        self._train_loader_state = state_dict.get("train_loader")
+        """Keep this rank's saved training loader state for the next :meth:`train_dataloader`."""
+        rank, world = self._rank()
+        self._train_loader_state = rank_loader_state(state_dict, rank, world)
+        self._train_loader_epoch = int(state_dict.get("epoch", 0))
 
     def use_teacher_cache(self, cache: Any, max_keypoints: int) -> None:
         """Give every training sample the cached teacher output (``sample["teacher"]``).
@@ -474,10 +546,26 @@ class StereoDataModule(pl.LightningDataModule):
         generator = None
         if train and self.seed is not None:
             generator = torch.Generator().manual_seed(self.seed)
+        rank, world = self._rank()
+        sampler = None
+        if train and world > 1:
+            sampler = DistributedSampler(
+                dataset, num_replicas=world, rank=rank, shuffle=True, seed=self.seed or 0
+            )
+            # Lightning sets the epoch when an epoch starts, but a resumed run makes its first
+            # iterator before that, and before its loop's progress is back (the order would be
+            # epoch 0's): the saved state names the epoch it continues.
+            sampler.set_epoch(self._train_loader_epoch)
+            self._train_loader_epoch = 0
+            if self.num_workers == 0:
+                # The augmentations then draw from this process's generators, which
+                # `seed_everything` set alike on every rank: every rank drew the same crops.
+                _seed_process((self.seed if self.seed is not None else 0) + rank)
         loader = loader_class(
             dataset,
             batch_size=batch_size,
-            shuffle=train,
+            shuffle=train and sampler is None,
+            sampler=sampler,
             drop_last=train,  # GwcNet drops the last partial training batch
             num_workers=self.num_workers,
             pin_memory=self.pin_memory,
