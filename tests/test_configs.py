@@ -10,7 +10,7 @@ from omegaconf import OmegaConf
 from helpers import CONF_DIR, compose_config
 from icg_lightning.module import StereoLitModule
 from icg_lightning.train import check_required_options
-from icg_lightning.utils import benchmark_config
+from icg_lightning.utils import benchmark_config, benchmark_names
 
 
 def options(group: str) -> list[str]:
@@ -427,3 +427,17 @@ def test_export_applies_the_cpu_settings(tmp_path, monkeypatch):
     with pytest.raises(export_module.ExportError, match="unknown export format"):
         export_module.export_from_config(cfg)
     assert seen == [False]
+
+
+def test_unknown_test_benchmarks_stop_the_run_before_training(tmp_path):
+    """A misspelt benchmark used to fail after the whole training run, with no results; a name
+    without brackets was read letter by letter ("unknown data option 'm'")."""
+    cfg = compose_config("train", ["test_benchmarks=[motorcyle]"], tmp_path)
+    with pytest.raises(
+        ValueError, match=r"^test_benchmarks: unknown data option\(s\) \['motorcyle'\]"
+    ):
+        check_required_options(cfg)
+    check_required_options(compose_config("train", ["test=false", "test_benchmarks=[x]"], tmp_path))
+    plain = compose_config("train", ["test_benchmarks=motorcycle"], tmp_path)
+    assert benchmark_names(plain) == ["motorcycle"]
+    check_required_options(plain)

@@ -72,9 +72,10 @@ def test_motorcycle_config_is_test_only(tmp_path):
     dm.prepare_data()
     dm.setup("test")
     check_batch(next(iter(dm.test_dataloader())), (500, 741), 1, with_occ=False)
-    with pytest.raises(RuntimeError, match="no train dataset configured: set data.train_dataset"):
+    # a ValueError: `train data=motorcycle` ends in one line, not two tracebacks
+    with pytest.raises(ValueError, match="no train dataset configured: this data option is for "):
         dm.train_dataloader()
-    with pytest.raises(RuntimeError, match="no val dataset configured"):
+    with pytest.raises(ValueError, match="no val dataset configured: .* test_benchmarks=.*eval"):
         dm.val_dataloader()
 
 

@@ -330,7 +330,7 @@ class StereoLitModule(pl.LightningModule):
         datamodule = getattr(self.trainer, "datamodule", None) if self._trainer else None
         try:
             return list(getattr(datamodule, f"{stage}_names"))
-        except (AttributeError, RuntimeError, TypeError):
+        except (AttributeError, RuntimeError, TypeError, ValueError):
             return None
 
     def _metric(self, store: nn.ModuleDict, key: str) -> DisparityMetrics:

@@ -41,6 +41,7 @@ from icg_lightning.data.verify import dataset_files
 from icg_lightning.provenance import keep_earlier_sitting, write_run_info
 from icg_lightning.teacher_cache import fill_for_training, teacher_settings
 from icg_lightning.utils import (
+    benchmark_names,
     entry_point,
     eval_trainer_kwargs,
     instantiate_list,
@@ -182,7 +183,8 @@ def check_required_options(cfg: DictConfig) -> None:
     experiment needs and only its user has: KITTI's ``init_from``, the IGEV recipe's ImageNet
     ``model.backbone_weights``), when ``test_weights`` is not one of :data:`TEST_WEIGHTS`, or
     when ``ckpt_path`` is given with ``train=false`` (it resumes training: it was ignored, and a
-    randomly initialised network was tested).
+    randomly initialised network was tested), or when ``test_benchmarks`` names an unknown data
+    option (it used to fail after training, with no results written).
 
     A list rather than ``???`` values: OmegaConf keeps an earlier value when a later config
     merges ``???`` onto it, so an experiment cannot make ``conf/train.yaml``'s ``init_from:
@@ -197,6 +199,8 @@ def check_required_options(cfg: DictConfig) -> None:
             "experiment needs it, and its config's comment says what it expects "
             "(required_options=[] runs without it on purpose)"
         )
+    if cfg.get("test", True):
+        benchmark_names(cfg)  # a misspelt benchmark stops the run now, not after training
     if cfg.get("test_weights", "final") not in TEST_WEIGHTS:
         raise ValueError(f"test_weights={cfg.test_weights}: expected one of {TEST_WEIGHTS}")
     if cfg.get("ckpt_path") and not cfg.get("train", True):

@@ -283,6 +283,28 @@ def data_option_config(name: str) -> dict[str, Any]:
     return OmegaConf.to_container(composed.data, resolve=False)
 
 
+def benchmark_names(cfg: DictConfig) -> list[str]:
+    """``cfg.test_benchmarks`` as a list of data options, each checked to exist.
+
+    ``test_benchmarks=motorcycle`` (no brackets) arrives as a string: one name, not its letters.
+    ``train`` calls this before it trains, so a misspelt name stops the run at once, not after
+    hours of training with no figure written.
+
+    Raises:
+        ValueError: a name with no ``conf/data/<name>.yaml``, listing the options.
+    """
+    names = cfg.get("test_benchmarks") or []
+    names = [names] if isinstance(names, str) else [str(name) for name in names]
+    options = sorted(p.stem for p in (CONF_DIR / "data").glob("*.yaml"))
+    unknown = [name for name in names if name not in options]
+    if unknown:
+        raise ValueError(
+            f"test_benchmarks: unknown data option(s) {unknown}: no conf/data/<name>.yaml; "
+            f"options: {options}"
+        )
+    return names
+
+
 def benchmark_config(cfg: DictConfig, name: str) -> DictConfig:
     """The data option ``name`` (:func:`data_option_config`), resolved against ``cfg`` (paths).
 
@@ -349,7 +371,7 @@ def run_benchmarks(
     plan: list[tuple[str, DictConfig | pl.LightningDataModule]] = []
     if first is not None:
         plan.append((data_option_name(), first))
-    plan += [(name, benchmark_config(cfg, name)) for name in cfg.get("test_benchmarks") or []]
+    plan += [(name, benchmark_config(cfg, name)) for name in benchmark_names(cfg)]
     if not plan:
         raise ValueError("nothing to evaluate: give data=NAME and/or test_benchmarks=[NAME,...]")
     results: dict[str, dict[str, float]] = {}

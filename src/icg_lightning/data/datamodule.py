@@ -519,7 +519,14 @@ class StereoDataModule(pl.LightningDataModule):
 
     def _get(self, split: str) -> dict[str, Dataset]:
         if self.factories[split] is None:
-            raise RuntimeError(
+            # a user's choice, not a bug: a ValueError, which the entry points print in one line
+            if split != "test" and self.factories["test"] is not None:
+                raise ValueError(
+                    f"no {split} dataset configured: this data option is for testing only (as "
+                    f"data=motorcycle): give it in test_benchmarks=[...] or to eval, train on "
+                    f"another, or set data.{split}_dataset"
+                )
+            raise ValueError(
                 f"no {split} dataset configured: set data.{split}_dataset in the data config "
                 f"(root={self.root})"
             )
