@@ -247,3 +247,34 @@ def test_motorcycle_pair_crops_and_resizes():
     assert left.shape == right.shape == (1, 3, 64, 128)
     assert torch.equal(left, full_l[..., 218:282, 306:434])  # the centre crop: real pixels
     assert motorcycle_pair((512, 768))[0].shape == (1, 3, 512, 768)
+
+
+def test_exported_weights_of_a_network_with_a_submodule_called_net_load_whole():
+    """Only a training checkpoint's keys lose their ``net.`` prefix: an exported network with a
+    submodule named ``net`` kept only those keys, and the error that followed named no key."""
+    from torch import nn
+
+    from icg_lightning.checkpoints import CheckpointError, load_network_weights, network_state_dict
+
+    class Wrapped(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.net, self.head = nn.Linear(2, 2), nn.Linear(2, 1)
+
+    exported = {"state_dict": Wrapped().state_dict(), "model_config": {}}
+    assert set(network_state_dict(exported)) == {
+        "net.weight",
+        "net.bias",
+        "head.weight",
+        "head.bias",
+    }
+    load_network_weights(Wrapped(), exported)
+    training = {
+        "state_dict": {"net.weight": torch.ones(1), "icg.x": torch.ones(1)},
+        "global_step": 3,
+    }
+    assert set(network_state_dict(training)) == {"weight"}
+    with pytest.raises(
+        CheckpointError, match=r"do not fit Wrapped: .*Missing key\(s\).*head.weight"
+    ):
+        load_network_weights(Wrapped(), training)

@@ -205,3 +205,26 @@ def test_trimming_the_padding_changes_no_loss():
         b, _ = icg(fl, fr, padded, batch)
     for name in a:
         assert b[name].item() == pytest.approx(a[name].item(), rel=1e-5, abs=1e-6)
+
+
+def test_a_checkpoint_with_the_heads_old_key_names_resumes():
+    """Heads saved before ``qkv_q`` / ``qkv_kv`` became ``to_q`` / ``to_kv``: the resume check
+    mapped the names, but Lightning's strict load right after ``on_load_checkpoint`` did not."""
+    from torch import nn
+
+    from icg_lightning.models.tiny_example import TinyStereo
+    from icg_lightning.module import StereoLitModule
+
+    torch.manual_seed(0)
+    net = TinyStereo()
+    module = StereoLitModule(net, teacher=nn.Identity(), icg=ICGHeads(net.feature_channels))
+    state = module.state_dict()
+    old = {
+        k.replace(".to_q.", ".qkv_q.").replace(".to_kv.", ".qkv_kv."): v for k, v in state.items()
+    }
+    assert sum(k not in state for k in old) >= 4
+    checkpoint = {"state_dict": old}
+    module.on_load_checkpoint(checkpoint)
+    fresh = StereoLitModule(TinyStereo(), teacher=nn.Identity(), icg=ICGHeads(net.feature_channels))
+    fresh.load_state_dict(checkpoint["state_dict"], strict=True)
+    assert all(torch.equal(fresh.state_dict()[k], v) for k, v in state.items())

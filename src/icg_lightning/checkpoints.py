@@ -68,11 +68,24 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 
 def network_state_dict(ckpt: dict[str, Any]) -> dict[str, torch.Tensor]:
-    """The bare network's weights: ``net.*`` of a training checkpoint, or the whole exported dict."""
+    """The bare network's weights: ``net.*`` of a training checkpoint, or the whole exported dict.
+
+    A training checkpoint is told by Lightning's own keys, or by every key being the module's
+    (``net.*``, ``icg.*``), not by one ``net.`` key: the exported weights of a network with a
+    submodule called ``net`` have such keys too, and lost every other one.
+    """
     state = ckpt["state_dict"]
-    if any(k.startswith("net.") for k in state):
+    lightning = "pytorch-lightning_version" in ckpt or "global_step" in ckpt
+    if lightning or (state and all(str(k).startswith(("net.", "icg.")) for k in state)):
         return {k[len("net.") :]: v for k, v in state.items() if k.startswith("net.")}
     return dict(state)
+
+
+def _load_error(error: RuntimeError) -> str:
+    """torch's ``load_state_dict`` error in one line: its first line is only the header
+    ("Error(s) in loading state_dict for X:"); the missing, unexpected or misshapen keys follow."""
+    message = " ".join(str(error).split())
+    return message if len(message) <= 400 else message[:400] + " ..."
 
 
 @contextmanager
@@ -126,10 +139,9 @@ def load_network_weights(net: nn.Module, ckpt: dict[str, Any]) -> None:
     try:
         net.load_state_dict(network_state_dict(ckpt), strict=True)
     except RuntimeError as error:
-        first = str(error).strip().splitlines()[0]
         raise CheckpointError(
-            f"the checkpoint's weights do not fit {type(net).__name__}: {first} (a checkpoint of "
-            f"another model? give its architecture with model=NAME)"
+            f"the checkpoint's weights do not fit {type(net).__name__}: {_load_error(error)} (a "
+            f"checkpoint of another model? give its architecture with model=NAME)"
         ) from error
 
 
@@ -196,9 +208,8 @@ def build_icg_heads(
     try:
         icg.load_state_dict(state, strict=True)
     except RuntimeError as error:
-        first = str(error).strip().splitlines()[0]
         raise CheckpointError(
-            f"the checkpoint's ICG heads do not fit their config: {first}"
+            f"the checkpoint's ICG heads do not fit their config: {_load_error(error)}"
         ) from error
     try:
         teacher = hydra.utils.instantiate(OmegaConf.create(teacher_cfg))
