@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import hydra
 import numpy as np
 import pytest
@@ -522,3 +524,46 @@ def test_cached_keypoints_do_not_land_on_padto_s_padding():
     # (right, strongest first: 1, 2, 0, all inside the content)
     assert out["kp_mask_r"].tolist() == [True, True, True, False]
     assert torch.allclose(out["assignment"][:, :3].sum(0), p[:, [1, 2, 0]].sum(0))
+
+
+def test_a_sample_moved_without_a_geometry_record_is_refused():
+    """The cache follows only transforms that compose ``meta["geometry"]``: a sample of another
+    size with no record got the stored frame's targets, silently (a review's 2x downscale)."""
+    entry, _ = _hand_entry()
+    moved = _sample(10, 15)
+    moved["meta"] = {k: v for k, v in moved.get("meta", {}).items() if k != "geometry"}
+
+    class _One(torch.utils.data.Dataset):
+        def __len__(self):
+            return 1
+
+        def __getitem__(self, index):
+            return dict(moved)
+
+        def files(self, index):
+            return {"left": "l.png", "right": "r.png"}
+
+    class _Stored:
+        folder = "nowhere"
+
+        def load(self, files):
+            return entry
+
+    with pytest.raises(
+        ValueError, match=r"is 10x15, its stored pair 20x30, .* records no geometry"
+    ):
+        CachedTeacherDataset(_One(), _Stored(), max_keypoints=4)[0]
+    moved.update(_sample(20, 30))  # the stored size and no record: the identity, accepted
+    moved["meta"] = {k: v for k, v in moved.get("meta", {}).items() if k != "geometry"}
+    assert CachedTeacherDataset(_One(), _Stored(), max_keypoints=4)[0]["teacher"]["kp_mask_l"].any()
+
+
+def test_a_cache_holding_fewer_keypoints_than_training_is_named(caplog):
+    cfg = {"_target_": "x", "max_keypoints": 512, "cache": "/tmp/c", "cache_keypoints": 256}
+    with caplog.at_level(logging.WARNING):
+        assert cache_from_config(cfg).max_keypoints == 256
+    assert "cache_keypoints (256) is below teacher.max_keypoints (512)" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        cache_from_config({**cfg, "cache_keypoints": 1024})
+    assert "cache_keypoints" not in caplog.text

@@ -129,6 +129,16 @@ def cache_from_config(cfg: Mapping[str, Any] | DictConfig | None) -> TeacherCach
     if cfg is None or not cfg.get("cache"):
         return None
     keypoints = int(cfg.get("cache_keypoints") or cfg.get("max_keypoints") or 512)
+    training_k = int(cfg.get("max_keypoints") or keypoints)
+    if keypoints < training_k:
+        # a crop then holds at most the stored K, padded to the training K: allowed (the
+        # tests fill small caches), but not what a user who raised max_keypoints expects
+        log.warning(
+            "teacher.cache_keypoints (%d) is below teacher.max_keypoints (%d): a crop gets at "
+            "most %d keypoints (the cache stores each whole image's strongest, of which a crop "
+            "keeps a part; give cache_keypoints well above max_keypoints)",
+            keypoints, training_k, keypoints,
+        )  # fmt: skip
     settings = {**teacher_settings(cfg), "max_keypoints": keypoints}
     return TeacherCache(cfg["cache"], settings)
 
@@ -414,6 +424,21 @@ class CachedTeacherDataset(Dataset):
                 "with `python -m icg_lightning.teacher_cache` (same data and teacher options)"
             )
         meta = sample.get("meta") or {}
+        if "geometry" not in meta:
+            # No record of a transform: the sample must be the stored image as it is (a resize
+            # or crop that does not compose meta["geometry"] would get targets in another frame;
+            # a flip that keeps the size cannot be told, see data/geometry.py).
+            pad = [int(v) for v in meta.get("pad") or (0, 0, 0, 0)]
+            h, w = sample["left"].shape[-2:]
+            seen = [int(h) - pad[2] - pad[3], int(w) - pad[0] - pad[1]]
+            if seen != [int(v) for v in entry["size"]]:
+                raise ValueError(
+                    f"teacher.cache: a sample of {files.get('left')} is {seen[0]}x{seen[1]}, "
+                    f"its stored pair {entry['size'][0]}x{entry['size'][1]}, and its meta "
+                    f"records no geometry: a transform that moves pixels must compose "
+                    f"meta['geometry'] (icg_lightning.data.geometry) for the cache to follow "
+                    f"it; or train without teacher.cache"
+                )
         sample["teacher"] = sample_teacher_output(
             entry,
             geometry_of(meta or None),

@@ -2,8 +2,10 @@
 
 Every geometric transform of the data path (crops, the right view's vertical offset, resizing,
 padding) composes its own map onto the record, so that anything computed once on the stored
-images (the teacher cache, :mod:`icg_lightning.teachers.cache`) can be brought to the pixels of
-the sample that training sees.
+images (the teacher cache, :mod:`icg_lightning.teacher_cache`) can be brought to the pixels of
+the sample that training sees. A transform of one's own that moves pixels must compose its map
+too when ``teacher.cache`` is on: the cache refuses a sample without a record whose size is not
+the stored image's, but a flip that keeps the size cannot be told from no transform.
 
 The record is a float64 tensor ``[2, 4]``: row 0 is the left view, row 1 the right view, each
 ``(sx, sy, tx, ty)`` mapping a pixel of the stored image to the sample,
