@@ -224,3 +224,22 @@ def test_concurrent_generation_into_one_root(tmp_path, monkeypatch):
     assert json.loads((tmp_path / MANIFEST_NAME).read_text())["pairs"] == 14
     assert len(SceneFlowDataset(tmp_path, "train", subsets=["FlyingThings3D"])) == 12
     assert not list(tmp_path.glob(".synthetic-tmp-*"))
+
+
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [
+        ({"num_shapes": [3]}, r"num_shapes must be a count >= 0 or an inclusive \[min, max\]"),
+        ({"num_shapes": [12, 5]}, r"num_shapes .* 0 <= min <= max, got \[12, 5\]"),
+        ({"num_shapes": -1}, r"num_shapes .* got -1"),
+        ({"frames_per_sequence": 0}, r"data.prepare.frames_per_sequence must be at least 1, got 0"),
+        ({"height": 0}, r"data.prepare.height must be at least 1 px, got 0"),
+    ],
+)
+def test_bad_settings_are_named_before_anything_is_rendered(tmp_path, setting, message):
+    # an IndexError, numpy's "low >= high", a ZeroDivisionError, "zero-size array", or (for a
+    # negative count) a set without shapes, before
+    args = {"num_train": 1, "num_test": 0, "height": 32, "width": 48, "max_disp": 16}
+    with pytest.raises(ValueError, match=message):
+        ensure_synthetic(tmp_path, progress=False, **{**args, **setting})
+    assert not (tmp_path / "FlyingThings3D").exists()

@@ -129,7 +129,9 @@ class TinyStereo(nn.Module):
 
     Args:
         max_disp: disparity range at input resolution; a positive multiple of 4 (the volume has
-            ``max_disp // 4`` candidates at stride 4).
+            ``max_disp // 4`` candidates at stride 4, 0, 4, ..., ``max_disp - 4`` input pixels, so
+            the soft-argmin reaches at most ``max_disp - 4``: the simplest form, kept for the
+            guide; GwcNet upsamples its volume to ``max_disp`` candidates instead).
         feature_channels: ``C``, channels of the stride-4 unary features (what the ICG heads
             read); a multiple of ``num_groups``.
         stem_channels: width of the stride-2 convolutions before the features' resolution.

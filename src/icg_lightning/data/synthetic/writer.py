@@ -30,6 +30,25 @@ def _settings_path(root: Path) -> Path:
     return root / MANIFEST_NAME
 
 
+def _check_settings(height, width, num_shapes, frames_per_sequence) -> None:
+    """``ValueError`` naming the ``data.prepare`` option, instead of numpy's or Python's error
+    from deep inside the renderer (or, for a negative count, a set without shapes)."""
+    for option, value in (("height", height), ("width", width)):
+        if int(value) < 1:
+            raise ValueError(f"data.prepare.{option} must be at least 1 px, got {value}")
+    if int(frames_per_sequence) < 1:
+        raise ValueError(
+            f"data.prepare.frames_per_sequence must be at least 1, got {frames_per_sequence}"
+        )
+    counts = [num_shapes] if isinstance(num_shapes, int) else list(num_shapes)
+    ordered = isinstance(num_shapes, int) or (len(counts) == 2 and counts[0] <= counts[1])
+    if not ordered or min(int(n) for n in counts) < 0:
+        raise ValueError(
+            f"data.prepare.num_shapes must be a count >= 0 or an inclusive [min, max] with "
+            f"0 <= min <= max, got {num_shapes}"
+        )
+
+
 def ensure_synthetic(root, num_train: int = 400, num_test: int = 40, height: int = 160,
                      width: int = 320, max_disp: float = 64, seed: int = 0,
                      num_shapes: int | tuple[int, int] = (5, 12), frames_per_sequence: int = 10,
@@ -51,6 +70,7 @@ def ensure_synthetic(root, num_train: int = 400, num_test: int = 40, height: int
     Returns:
         ``root`` as a Path.
     """
+    _check_settings(height, width, num_shapes, frames_per_sequence)
     root = Path(root)
     settings = {"version": SYNTHETIC_VERSION, "num_train": int(num_train),
                 "num_test": int(num_test), "height": int(height), "width": int(width),
