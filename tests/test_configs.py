@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import hydra
 import pytest
 import torch
@@ -441,3 +443,20 @@ def test_unknown_test_benchmarks_stop_the_run_before_training(tmp_path):
     plain = compose_config("train", ["test_benchmarks=motorcycle"], tmp_path)
     assert benchmark_names(plain) == ["motorcycle"]
     check_required_options(plain)
+
+
+def test_a_resume_limited_by_both_epochs_and_steps_at_an_epoch_end_is_warned(tmp_path, caplog):
+    """Lightning counts the finished epoch again: such a resume may stop having trained nothing."""
+    from icg_lightning.train import warn_if_resume_ends_early
+
+    def checkpoint(last):
+        progress = {"is_last_batch": last, "total": {}, "current": {}}
+        return {"loops": {"fit_loop": {"epoch_loop.batch_progress": progress}}}
+
+    both = compose_config("train", ["trainer.max_epochs=2", "trainer.max_steps=12"], tmp_path)
+    with caplog.at_level(logging.WARNING):
+        assert warn_if_resume_ends_early(both, checkpoint(True))
+    assert "counts that epoch again" in caplog.text
+    assert not warn_if_resume_ends_early(both, checkpoint(False))  # inside an epoch: exact
+    one = compose_config("train", ["trainer.max_epochs=2", "trainer.max_steps=-1"], tmp_path)
+    assert not warn_if_resume_ends_early(one, checkpoint(True))

@@ -242,6 +242,33 @@ def checkpoint_to_resume(
     return None
 
 
+def warn_if_resume_ends_early(cfg: DictConfig, ckpt: dict) -> bool:
+    """Warn (and return True) when a run limited by both ``trainer.max_epochs`` and
+    ``trainer.max_steps`` resumes from a checkpoint written at an epoch's end.
+
+    Lightning then enters the finished epoch again, counts it a second time and may stop at
+    ``max_epochs`` having trained nothing, with exit status 0 (a review's run: ``max_epochs=2
+    max_steps=12`` resumed after epoch 1 trained no step). Limited by one of them (the other
+    -1, as every experiment is), the resume is exact. Only warned: a requeued job cannot be
+    given other options, and its log then says why it ended.
+    """
+    trainer = cfg.get("trainer") or {}
+    epochs, steps = trainer.get("max_epochs"), trainer.get("max_steps", -1)
+    if epochs in (None, -1) or steps in (None, -1):
+        return False
+    batch = ckpt.get("loops", {}).get("fit_loop", {}).get("epoch_loop.batch_progress", {})
+    if not batch.get("is_last_batch"):
+        return False
+    log.warning(
+        "resuming from a checkpoint written at an epoch's end with both trainer.max_epochs=%s "
+        "and trainer.max_steps=%s: Lightning counts that epoch again and may stop at max_epochs "
+        "before max_steps; limit the run by one of them (the other -1)",
+        epochs,
+        steps,
+    )
+    return True
+
+
 def check_resume_fits(cfg: DictConfig, ckpt_path: str | Path, out_dir: Path) -> None:
     """Refuse, before anything is written, a resume whose network or heads differ from the
     checkpoint's: the command line is not read back from the run folder, so resuming a run
@@ -254,6 +281,7 @@ def check_resume_fits(cfg: DictConfig, ckpt_path: str | Path, out_dir: Path) -> 
         CheckpointError: in one line, with what differs and the overrides to repeat.
     """
     ckpt = load_checkpoint(ckpt_path)
+    warn_if_resume_ends_early(cfg, ckpt)
     differ = []
     stored = ckpt.get("model_config")
     if stored is not None and cfg.get("model") is not None:

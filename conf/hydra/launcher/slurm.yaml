@@ -3,7 +3,9 @@
 #   python -m icg_lightning.train -m hydra/launcher=slurm trainer=ddp data.batch_size=4 \
 #       +experiment=sceneflow_gwcnet                  # 4 GPUs x 4 = GwcNet's 16 pairs a step
 #   python -m icg_lightning.train -m hydra/launcher=slurm trainer=ddp_multinode \
-#       trainer.num_nodes=2 data.batch_size=1 +experiment=sceneflow_igev   # 2 x 4 x 1 = IGEV's 8
+#       trainer.num_nodes=2 data.batch_size=1 +experiment=sceneflow_igev \
+#       model.backbone_weights=/path/to/mobilenetv2_100.pth   # 2 x 4 x 1 = IGEV's 8 pairs a step
+#   (sceneflow_igev requires its ImageNet backbone: without it the job stops at once)
 # data.batch_size is per GPU (train warns when the total differs from recipe_batch_size). The
 # node count is trainer.num_nodes, which the launcher's nodes follows: setting
 # hydra.launcher.nodes to another value makes SLURM and Lightning disagree.
