@@ -261,3 +261,53 @@ def test_two_process_run_resumed_at_an_epoch_end_trains_as_if_uninterrupted(tmp_
     assert resumed["weights"].keys() == whole["weights"].keys()
     for name, value in whole["weights"].items():
         assert torch.equal(resumed["weights"][name], value), name
+
+
+def test_a_save_due_before_a_mid_epoch_validation_waits_for_it(tmp_path):
+    """With ``trainer.val_check_interval``, a save at the step a validation follows held the
+    state before that validation, and a run resumed from it never ran it."""
+    import shutil
+
+    import lightning.pytorch as pl
+
+    class Module(pl.LightningModule):
+        def __init__(self, events):
+            super().__init__()
+            self.layer, self.events = torch.nn.Linear(2, 1), events
+
+        def training_step(self, batch, index):
+            return self.layer(batch).pow(2).mean()
+
+        def validation_step(self, batch, index):
+            if not self.trainer.sanity_checking:
+                self.events.append(("val", self.global_step))
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), 0.1)
+
+        def train_dataloader(self):
+            return torch.utils.data.DataLoader(torch.randn(8, 2), batch_size=1)
+
+        def val_dataloader(self):
+            return torch.utils.data.DataLoader(torch.randn(1, 2), batch_size=1)
+
+    class Recording(LastCheckpoint):
+        def save(self, trainer, force=False):
+            super().save(trainer, force)
+            trainer.lightning_module.events.append(("save", trainer.global_step))
+            if trainer.global_step == 3 and not force:
+                shutil.copy(self.path, self.dirpath / "at3.ckpt")
+
+    def trainer(callback):
+        return pl.Trainer(
+            max_epochs=1, val_check_interval=3, callbacks=[callback], logger=False,
+            enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+            accelerator="cpu", num_sanity_val_steps=0,
+        )  # fmt: skip
+
+    events: list = []
+    trainer(Recording(tmp_path, 3)).fit(Module(events))
+    assert events[:4] == [("val", 3), ("save", 3), ("val", 6), ("save", 6)]
+    resumed: list = []
+    trainer(LastCheckpoint(tmp_path / "r", 3)).fit(Module(resumed), ckpt_path=tmp_path / "at3.ckpt")
+    assert resumed == [("val", 6)]  # the step-3 validation is not run twice, step 6's is run

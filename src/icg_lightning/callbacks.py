@@ -39,7 +39,9 @@ class LastCheckpoint(Callback):
     Lightning version here then skipped that validation on resume, and the file of a run
     whose last step is such a step named a best checkpoint ``save_top_k`` had deleted). The
     loader's state saved there is the data module's to give back (``StereoDataModule
-    .state_dict``). Training's end always saves, so the final file is the final state.
+    .state_dict``). A save due at a step after which a mid-epoch validation runs
+    (``trainer.val_check_interval``) waits for that validation's end likewise. Training's end
+    always saves, so the final file is the final state.
 
     Other saves happen in ``on_train_batch_end``, where Lightning's own ``ModelCheckpoint``
     saves too, and Lightning hands the step's metrics to the loggers only after that hook: a run killed in
@@ -61,6 +63,7 @@ class LastCheckpoint(Callback):
         self.every_n_train_steps = int(every_n_train_steps)
         self._saved_step: int | None = None
         self._due_at_epoch_end = False
+        self._due_after_validation = False
 
     @property
     def path(self) -> Path:
@@ -86,16 +89,40 @@ class LastCheckpoint(Callback):
         if every and trainer.global_step % every == 0:
             if trainer.fit_loop.epoch_loop.batch_progress.is_last_batch:
                 self._due_at_epoch_end = True
+            elif _validation_follows(trainer):
+                # a mid-epoch validation (trainer.val_check_interval) runs after this hook:
+                # saved now, the file would hold the state before it, and a resume skip it
+                self._due_after_validation = True
             else:
                 self.save(trainer)
 
+    def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self._due_after_validation and not trainer.sanity_checking:
+            self._due_after_validation = False
+            self.save(trainer)
+
     def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        if self._due_at_epoch_end:
-            self._due_at_epoch_end = False
+        if self._due_at_epoch_end or self._due_after_validation:
+            self._due_at_epoch_end = self._due_after_validation = False
             self.save(trainer)
 
     def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         self.save(trainer, force=True)
+
+
+def _validation_follows(trainer: pl.Trainer) -> bool:
+    """Whether Lightning validates right after this training batch (inside the epoch).
+
+    Asks the epoch loop's own rule (a private method of Lightning 2.x); where it is missing or
+    fails, answers False, and the save happens at once, as before.
+    """
+    loop = trainer.fit_loop.epoch_loop
+    if getattr(loop, "_skip_next_val", False):
+        return False
+    try:
+        return bool(loop._should_check_val_fx(trainer.fit_loop._data_fetcher))
+    except Exception:  # noqa: BLE001 - another Lightning: keep the plain behaviour
+        return False
 
 
 def find_last_checkpoint(run_dir: str | Path) -> Path:
