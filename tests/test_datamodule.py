@@ -143,19 +143,24 @@ def test_compose_and_random_crop_are_seeded():
 def test_each_rank_takes_its_own_loader_state_back(caplog):
     from icg_lightning.data.datamodule import rank_loader_state, use_rank_loader_state
 
-    saved = {"train_loader": "r0", "train_loader_per_rank": ["r0", "r1"], "epoch": 1}
-    assert [rank_loader_state(saved, r, 2) for r in (0, 1)] == ["r0", "r1"]
-    single = {"train_loader": "only"}
-    assert rank_loader_state(single, 0, 1) == "only"
-    with caplog.at_level(logging.WARNING):
-        assert [rank_loader_state(single, r, 2) for r in (0, 1)] == ["only", None]
-    assert "not of 2 ranks: rank 0 resumes its stream" in caplog.text
-    # Lightning's own copy, loaded into a run resumed inside an epoch, becomes this rank's
+    saved = {"train_loader": {"r": 0}, "train_loader_per_rank": [{"r": 0}, {"r": 1}], "epoch": 1}
+    assert [rank_loader_state(saved, r, 2) for r in (0, 1)] == [{"r": 0}, {"r": 1}]
+    # saved at an epoch's last batch: the data module's copy is marked, Lightning's stays raw
+    finished = {**saved, "iterator_finished": True}
+    assert rank_loader_state(finished, 1, 2) == {"r": 1, "_iterator_finished": True}
+    assert rank_loader_state(finished, 1, 2, marked=False) == {"r": 1}
+    assert rank_loader_state(finished, 0, 1) == {"r": 0, "_iterator_finished": True}  # 1 process
+    single = {"train_loader": {"r": "only"}}
+    assert rank_loader_state(single, 0, 1) == {"r": "only"}
+    with caplog.at_level(logging.WARNING):  # a random sampler's state fits no distributed one
+        assert [rank_loader_state(single, r, 2) for r in (0, 1)] == [None, None]
+    assert "not of 2 ranks: every rank starts its loader afresh" in caplog.text
+    # Lightning's own copy, loaded into a run restored inside an epoch, becomes this rank's raw one
     checkpoint = {
-        "StereoDataModule": saved,
-        "loops": {"fit_loop": {"state_dict": {"combined_loader": ["r0"]}}},
+        "StereoDataModule": finished,
+        "loops": {"fit_loop": {"state_dict": {"combined_loader": [{"r": 0}]}}},
     }
     use_rank_loader_state(checkpoint, 1, 2)
-    assert checkpoint["loops"]["fit_loop"]["state_dict"]["combined_loader"] == ["r1"]
+    assert checkpoint["loops"]["fit_loop"]["state_dict"]["combined_loader"] == [{"r": 1}]
     use_rank_loader_state(checkpoint, 0, 1)  # one process: left as Lightning saved it
-    assert checkpoint["loops"]["fit_loop"]["state_dict"]["combined_loader"] == ["r1"]
+    assert checkpoint["loops"]["fit_loop"]["state_dict"]["combined_loader"] == [{"r": 1}]

@@ -83,7 +83,7 @@ def test_weights_format_is_the_bare_state_dict(checkpoints, tmp_path):
     ckpt = load_checkpoint(checkpoints["gwcnet_cpu"])
     result = export(checkpoints["gwcnet_cpu"], tmp_path / "w.pt", "weights")
     written = torch.load(result["path"], weights_only=False)
-    assert set(written) == {"state_dict", "model_config"}
+    assert set(written) == {"state_dict", "model_config", "kind"} and written["kind"] == "network"
     assert written["model_config"] == ckpt["model_config"]
     expected = {k[len("net.") :]: v for k, v in ckpt["state_dict"].items() if k.startswith("net.")}
     assert written["state_dict"].keys() == expected.keys()  # no icg.* key
@@ -127,7 +127,11 @@ def test_command_defaults_weights_to_net_pt(checkpoints, tmp_path):
     assert cfg.format == "weights" and cfg.output is None
     result = export_from_config(cfg)
     assert result["path"] == tmp_path / "out" / "net.pt"
-    assert set(torch.load(result["path"], weights_only=False)) == {"state_dict", "model_config"}
+    assert set(torch.load(result["path"], weights_only=False)) == {
+        "state_dict",
+        "model_config",
+        "kind",
+    }
     assert DEFAULT_FILENAMES == {
         "weights": "net.pt",
         "torchscript": "net.torchscript.pt",
@@ -278,3 +282,17 @@ def test_exported_weights_of_a_network_with_a_submodule_called_net_load_whole():
         CheckpointError, match=r"do not fit Wrapped: .*Missing key\(s\).*head.weight"
     ):
         load_network_weights(Wrapped(), training)
+
+
+def test_an_exported_wrapper_whose_every_key_starts_with_net_loads_whole():
+    from torch import nn
+
+    from icg_lightning.checkpoints import load_network_weights
+
+    class Wrapper(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.net = nn.Sequential(nn.Linear(2, 2))
+
+    exported = {"state_dict": Wrapper().state_dict(), "model_config": {}, "kind": "network"}
+    load_network_weights(Wrapper(), exported)

@@ -311,3 +311,58 @@ def test_a_save_due_before_a_mid_epoch_validation_waits_for_it(tmp_path):
     resumed: list = []
     trainer(LastCheckpoint(tmp_path / "r", 3)).fit(Module(resumed), ckpt_path=tmp_path / "at3.ckpt")
     assert resumed == [("val", 6)]  # the step-3 validation is not run twice, step 6's is run
+
+
+def test_a_save_after_a_mid_epoch_validation_records_that_validation_s_best(tmp_path):
+    """Lightning runs ModelCheckpoint after every plain callback: a last.ckpt saved at the
+    validation's end before it named the previous best, a file ModelCheckpoint then deleted."""
+    import lightning.pytorch as pl
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    scores = {3: 5.0, 6: 4.0}
+
+    class Module(pl.LightningModule):
+        def __init__(self):
+            super().__init__()
+            self.layer = torch.nn.Linear(2, 1)
+
+        def training_step(self, batch, index):
+            return self.layer(batch).pow(2).mean()
+
+        def validation_step(self, batch, index):
+            self.log("val/epe", scores.get(self.global_step, 9.0))
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), 0.1)
+
+        def train_dataloader(self):
+            return torch.utils.data.DataLoader(torch.randn(12, 2), batch_size=1)
+
+        def val_dataloader(self):
+            return torch.utils.data.DataLoader(torch.randn(1, 2), batch_size=1)
+
+    best = ModelCheckpoint(
+        dirpath=tmp_path, filename="step{step}", monitor="val/epe", save_top_k=1,
+        save_on_train_epoch_end=False, auto_insert_metric_name=False,
+    )  # fmt: skip
+    last = LastCheckpoint(tmp_path, every_n_train_steps=6)
+    trainer = pl.Trainer(
+        max_steps=7, val_check_interval=3, callbacks=[last, best], logger=False,
+        enable_progress_bar=False, enable_model_summary=False, accelerator="cpu",
+        num_sanity_val_steps=0,
+    )  # fmt: skip
+    kept = []
+
+    original = last.save
+
+    def save_and_keep(trainer, force=False):
+        original(trainer, force)
+        if trainer.global_step == 6 and not force:
+            kept.append(torch.load(last.path, weights_only=False)["callbacks"])
+
+    last.save = save_and_keep
+    trainer.fit(Module())
+    (saved,) = kept
+    state = next(v for k, v in saved.items() if k.startswith("ModelCheckpoint"))
+    assert Path(state["best_model_path"]).name == "step6.ckpt" and state["best_model_score"] == 4.0
+    assert trainer.callbacks[-1] is last and trainer.checkpoint_callback is best

@@ -69,6 +69,14 @@ class LastCheckpoint(Callback):
     def path(self) -> Path:
         return self.dirpath / LAST_NAME
 
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        # Last among the callbacks: Lightning runs its ModelCheckpoint after every plain
+        # callback, so a save at a validation's end taken before it held the best checkpoint of
+        # the validation before (a file ModelCheckpoint then deleted), and a resume tracked it.
+        if trainer.callbacks and trainer.callbacks[-1] is not self and self in trainer.callbacks:
+            trainer.callbacks.remove(self)
+            trainer.callbacks.append(self)
+
     def save(self, trainer: pl.Trainer, force: bool = False) -> None:
         # fast_dev_run is a smoke test: Lightning suppresses checkpointing there, and a
         # last.ckpt left behind would be a real resume point for ckpt_path=last

@@ -67,14 +67,22 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return ckpt
 
 
+#: ``kind`` of the files ``export`` writes: the bare network's weights and its ``model_config``.
+EXPORTED_KIND = "network"
+
+
 def network_state_dict(ckpt: dict[str, Any]) -> dict[str, torch.Tensor]:
     """The bare network's weights: ``net.*`` of a training checkpoint, or the whole exported dict.
 
-    A training checkpoint is told by Lightning's own keys, or by every key being the module's
-    (``net.*``, ``icg.*``), not by one ``net.`` key: the exported weights of a network with a
-    submodule called ``net`` have such keys too, and lost every other one.
+    ``export`` marks its files (``kind: network``, :data:`EXPORTED_KIND`): their keys are the
+    network's own even when a submodule is called ``net``, whose keys lost every other one when
+    any ``net.`` key meant a training checkpoint. Otherwise a training checkpoint is told by
+    Lightning's own keys, or (files written by hand, exports from before the mark) by every key
+    being the module's, ``net.*`` or ``icg.*``.
     """
     state = ckpt["state_dict"]
+    if ckpt.get("kind") == EXPORTED_KIND:
+        return dict(state)
     lightning = "pytorch-lightning_version" in ckpt or "global_step" in ckpt
     if lightning or (state and all(str(k).startswith(("net.", "icg.")) for k in state)):
         return {k[len("net.") :]: v for k, v in state.items() if k.startswith("net.")}

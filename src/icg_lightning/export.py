@@ -4,7 +4,8 @@
     python -m icg_lightning.export ckpt_path=PATH format=torchscript   # traced TorchScript
     python -m icg_lightning.export ckpt_path=PATH format=onnx          # needs pip install .[export]
 
-``weights`` writes ``state_dict`` (the baseline's own keys) and ``model_config``; it loads with
+``weights`` writes ``state_dict`` (the baseline's own keys), ``model_config`` and ``kind:
+network`` (what tells it from a training checkpoint); it loads with
 ``strict=True`` into the network built from that config, which has the baseline's parameter count.
 
 ``torchscript`` and ``onnx`` write a graph of :class:`ExportedStereo`: the network in eval mode
@@ -62,7 +63,7 @@ import torch.nn.functional as F
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
 
-from icg_lightning.checkpoints import build_network, load_checkpoint
+from icg_lightning.checkpoints import EXPORTED_KIND, build_network, load_checkpoint
 from icg_lightning.utils import entry_point, tune_cpu
 
 log = logging.getLogger(__name__)
@@ -99,7 +100,8 @@ def export_network(ckpt_path: str | Path, output: str | Path) -> Path:
     net = build_network(ckpt)
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"state_dict": net.state_dict(), "model_config": ckpt["model_config"]}, output)
+    exported = {"state_dict": net.state_dict(), "model_config": ckpt["model_config"]}
+    torch.save({**exported, "kind": EXPORTED_KIND}, output)
     n_params = sum(p.numel() for p in net.parameters())
     log.info("exported %s (%d parameters) to %s", type(net).__name__, n_params, output)
     return output

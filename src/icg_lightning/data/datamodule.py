@@ -105,37 +105,44 @@ def _seed_process(seed: int) -> None:
     random.seed(seed)
 
 
-def rank_loader_state(state: Mapping[str, Any], rank: int, world: int) -> Any:
+def rank_loader_state(state: Mapping[str, Any], rank: int, world: int, marked: bool = True) -> Any:
     """Rank ``rank``'s training loader state in a :meth:`StereoDataModule.state_dict`.
 
-    A checkpoint of a single-process run (or of another world size) has one state: rank 0
-    takes it, and the other ranks start their loaders fresh (a warning says the resumed
-    stream is not the one an uninterrupted run would draw).
+    ``marked``: as the data module loads it (a state saved at an epoch's last batch marked
+    finished); ``False``: raw, as Lightning's own copy is. A single process resuming a DDP
+    checkpoint takes rank 0's state. Several ranks resuming a checkpoint of one process, or of
+    another number of ranks, start their loaders afresh, with a warning: a single process's
+    state holds a random sampler's position, which the ranks' distributed samplers cannot take.
     """
     per_rank = state.get("train_loader_per_rank")
-    if world == 1 and not per_rank:
+    if world == 1:
+        if per_rank:
+            raw = per_rank[0]
+            return {**raw, "_iterator_finished": True} if state.get("iterator_finished") else raw
         return state.get("train_loader")
     if per_rank is not None and len(per_rank) == world:
-        return per_rank[rank]
-    if rank == 0 and state.get("train_loader") is not None:
+        raw = per_rank[rank]
+        finished = marked and state.get("iterator_finished")
+        return {**raw, "_iterator_finished": True} if finished else raw
+    if rank == 0 and (per_rank or state.get("train_loader") is not None):
         log.warning(
-            "the checkpoint holds the training loader state of %s, not of %d ranks: rank 0 "
-            "resumes its stream, the other ranks start theirs afresh",
+            "the checkpoint holds the training loader state of %s, not of %d ranks: every rank "
+            "starts its loader afresh (the batches are not the ones an uninterrupted run draws)",
             f"{len(per_rank)} ranks" if per_rank else "one process",
             world,
         )
-    return state.get("train_loader") if rank == 0 else None
+    return None
 
 
 def use_rank_loader_state(checkpoint: dict[str, Any], rank: int, world: int) -> None:
     """Give Lightning's copy of the training loader state in ``checkpoint`` (the one it loads
-    into a run resumed inside an epoch, ``loops.fit_loop.state_dict.combined_loader``) this
-    rank's state from the data module's (:meth:`StereoDataModule.state_dict`), in place."""
+    into a run restored inside an epoch, ``loops.fit_loop.state_dict.combined_loader``) this
+    rank's raw state from the data module's (:meth:`StereoDataModule.state_dict`), in place."""
     module_state = checkpoint.get(StereoDataModule.__qualname__)
     fit_loop = checkpoint.get("loops", {}).get("fit_loop", {}).get("state_dict", {})
     if world == 1 or not module_state or "combined_loader" not in fit_loop:
         return
-    state = rank_loader_state(module_state, rank, world)
+    state = rank_loader_state(module_state, rank, world, marked=False)
     fit_loop["combined_loader"] = [state] if state is not None else []
 
 
@@ -403,19 +410,26 @@ class StereoDataModule(pl.LightningDataModule):
         loader = trainer.train_dataloader if fitting else None
         if loader is None or not hasattr(loader, "state_dict"):
             return {}
-        state = loader.state_dict()
-        if trainer.fit_loop.epoch_loop.batch_progress.is_last_batch:
-            # every batch of the epoch was drawn: the next iterator starts the next epoch (a
-            # loader given this state unmarked would first finish the finished epoch, empty)
-            state = {**state, "_iterator_finished": True}
+        raw = loader.state_dict()
+        finished = bool(trainer.fit_loop.epoch_loop.batch_progress.is_last_batch)
+        # every batch of the epoch was drawn: the next iterator starts the next epoch (a loader
+        # given this state unmarked would first finish the finished epoch, empty). Only this
+        # copy is marked: Lightning's own copy, which it loads into a run restored inside an
+        # epoch (a best checkpoint, saved at a validation's end), is the raw state.
+        state = {**raw, "_iterator_finished": True} if finished else raw
         _, world = self._rank()
         if world == 1 or not torch.distributed.is_initialized():
             return {"train_loader": state}
         states: list[Any] = [None] * world
-        torch.distributed.all_gather_object(states, state)
+        torch.distributed.all_gather_object(states, raw)
         # the epoch whose order the loader draws, or after an epoch's last batch the next one
         epoch = int(trainer.fit_loop.epoch_progress.current.processed)
-        return {"train_loader": states[0], "train_loader_per_rank": states, "epoch": epoch}
+        return {
+            "train_loader": state if trainer.global_rank == 0 else None,
+            "train_loader_per_rank": states,
+            "iterator_finished": finished,
+            "epoch": epoch,
+        }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         """Keep this rank's saved training loader state for the next :meth:`train_dataloader`."""
@@ -520,7 +534,7 @@ class StereoDataModule(pl.LightningDataModule):
     def _get(self, split: str) -> dict[str, Dataset]:
         if self.factories[split] is None:
             # a user's choice, not a bug: a ValueError, which the entry points print in one line
-            if split != "test" and self.factories["test"] is not None:
+            if split != "test" and self.factories["train"] is None and self.factories["test"]:
                 raise ValueError(
                     f"no {split} dataset configured: this data option is for testing only (as "
                     f"data=motorcycle): give it in test_benchmarks=[...] or to eval, train on "
