@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import lightning.pytorch as pl
 import pytest
 import torch
 
@@ -263,33 +264,42 @@ def test_two_process_run_resumed_at_an_epoch_end_trains_as_if_uninterrupted(tmp_
         assert torch.equal(resumed["weights"][name], value), name
 
 
+class _LinearModule(pl.LightningModule):
+    """One linear layer on random pairs, batch 1: records its validations in ``events`` (not the
+    sanity check's) and logs ``val/epe`` from ``scores`` by global step (9 elsewhere)."""
+
+    def __init__(self, events: list | None = None, scores: dict | None = None, pairs: int = 8):
+        super().__init__()
+        self.layer, self.events, self.scores, self.pairs = (
+            torch.nn.Linear(2, 1),
+            events,
+            scores,
+            pairs,
+        )
+
+    def training_step(self, batch, index):
+        return self.layer(batch).pow(2).mean()
+
+    def validation_step(self, batch, index):
+        if self.events is not None and not self.trainer.sanity_checking:
+            self.events.append(("val", self.global_step))
+        if self.scores is not None:
+            self.log("val/epe", self.scores.get(self.global_step, 9.0))
+
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), 0.1)
+
+    def train_dataloader(self):
+        return torch.utils.data.DataLoader(torch.randn(self.pairs, 2), batch_size=1)
+
+    def val_dataloader(self):
+        return torch.utils.data.DataLoader(torch.randn(1, 2), batch_size=1)
+
+
 def test_a_save_due_before_a_mid_epoch_validation_waits_for_it(tmp_path):
     """With ``trainer.val_check_interval``, a save at the step a validation follows held the
     state before that validation, and a run resumed from it never ran it."""
     import shutil
-
-    import lightning.pytorch as pl
-
-    class Module(pl.LightningModule):
-        def __init__(self, events):
-            super().__init__()
-            self.layer, self.events = torch.nn.Linear(2, 1), events
-
-        def training_step(self, batch, index):
-            return self.layer(batch).pow(2).mean()
-
-        def validation_step(self, batch, index):
-            if not self.trainer.sanity_checking:
-                self.events.append(("val", self.global_step))
-
-        def configure_optimizers(self):
-            return torch.optim.SGD(self.parameters(), 0.1)
-
-        def train_dataloader(self):
-            return torch.utils.data.DataLoader(torch.randn(8, 2), batch_size=1)
-
-        def val_dataloader(self):
-            return torch.utils.data.DataLoader(torch.randn(1, 2), batch_size=1)
 
     class Recording(LastCheckpoint):
         def save(self, trainer, force=False):
@@ -306,40 +316,19 @@ def test_a_save_due_before_a_mid_epoch_validation_waits_for_it(tmp_path):
         )  # fmt: skip
 
     events: list = []
-    trainer(Recording(tmp_path, 3)).fit(Module(events))
+    trainer(Recording(tmp_path, 3)).fit(_LinearModule(events))
     assert events[:4] == [("val", 3), ("save", 3), ("val", 6), ("save", 6)]
     resumed: list = []
-    trainer(LastCheckpoint(tmp_path / "r", 3)).fit(Module(resumed), ckpt_path=tmp_path / "at3.ckpt")
+    trainer(LastCheckpoint(tmp_path / "r", 3)).fit(
+        _LinearModule(resumed), ckpt_path=tmp_path / "at3.ckpt"
+    )
     assert resumed == [("val", 6)]  # the step-3 validation is not run twice, step 6's is run
 
 
 def test_a_save_after_a_mid_epoch_validation_records_that_validation_s_best(tmp_path):
     """Lightning runs ModelCheckpoint after every plain callback: a last.ckpt saved at the
     validation's end before it named the previous best, a file ModelCheckpoint then deleted."""
-    import lightning.pytorch as pl
     from lightning.pytorch.callbacks import ModelCheckpoint
-
-    scores = {3: 5.0, 6: 4.0}
-
-    class Module(pl.LightningModule):
-        def __init__(self):
-            super().__init__()
-            self.layer = torch.nn.Linear(2, 1)
-
-        def training_step(self, batch, index):
-            return self.layer(batch).pow(2).mean()
-
-        def validation_step(self, batch, index):
-            self.log("val/epe", scores.get(self.global_step, 9.0))
-
-        def configure_optimizers(self):
-            return torch.optim.SGD(self.parameters(), 0.1)
-
-        def train_dataloader(self):
-            return torch.utils.data.DataLoader(torch.randn(12, 2), batch_size=1)
-
-        def val_dataloader(self):
-            return torch.utils.data.DataLoader(torch.randn(1, 2), batch_size=1)
 
     best = ModelCheckpoint(
         dirpath=tmp_path, filename="step{step}", monitor="val/epe", save_top_k=1,
@@ -361,7 +350,7 @@ def test_a_save_after_a_mid_epoch_validation_records_that_validation_s_best(tmp_
             kept.append(torch.load(last.path, weights_only=False)["callbacks"])
 
     last.save = save_and_keep
-    trainer.fit(Module())
+    trainer.fit(_LinearModule(scores={3: 5.0, 6: 4.0}, pairs=12))
     (saved,) = kept
     state = next(v for k, v in saved.items() if k.startswith("ModelCheckpoint"))
     assert Path(state["best_model_path"]).name == "step6.ckpt" and state["best_model_score"] == 4.0

@@ -490,13 +490,8 @@ def test_training_s_fill_follows_data_on_error(tmp_path, on_error):
         assert len(list(cache.folder.glob("*.pt"))) == 5
 
 
-def test_cached_keypoints_do_not_land_on_padto_s_padding():
-    """Padded pixels replicate the crop's border; the stored content beyond the crop is not
-    there, so a stored keypoint that maps onto them is dropped (a review found them kept)."""
-    entry, p = _hand_entry()
-    sample = crop_sample(_sample(20, 30), top=0, left=0, height=16, width=22)
-    sample = PadTo(18, 26)(sample)  # 2 rows on top, 4 columns on the right
-    assert sample["meta"]["pad"].tolist() == [0, 4, 2, 0]
+def _cached_sample(sample: dict, entry: dict, max_keypoints: int = 4) -> dict:
+    """``sample`` through :class:`CachedTeacherDataset` with ``entry`` as its stored output."""
 
     class _One(torch.utils.data.Dataset):
         def __len__(self):
@@ -514,7 +509,18 @@ def test_cached_keypoints_do_not_land_on_padto_s_padding():
         def load(self, files):
             return entry
 
-    out = CachedTeacherDataset(_One(), _Stored(), max_keypoints=4)[0]["teacher"]
+    return CachedTeacherDataset(_One(), _Stored(), max_keypoints=max_keypoints)[0]
+
+
+def test_cached_keypoints_do_not_land_on_padto_s_padding():
+    """Padded pixels replicate the crop's border; the stored content beyond the crop is not
+    there, so a stored keypoint that maps onto them is dropped (a review found them kept)."""
+    entry, p = _hand_entry()
+    sample = crop_sample(_sample(20, 30), top=0, left=0, height=16, width=22)
+    sample = PadTo(18, 26)(sample)  # 2 rows on top, 4 columns on the right
+    assert sample["meta"]["pad"].tolist() == [0, 4, 2, 0]
+
+    out = _cached_sample(sample, entry)["teacher"]
     # left, strongest first: 0 (3, 2) -> (3, 4); 2 (25, 15) -> (25, 17) is on a padded column;
     # 3 (12.4, 10.2) -> (12.4, 12.2) keeps its pixel against 1 (0.5 < 0.7)
     kept = out["keypoints_l"][out["kp_mask_l"]]
@@ -533,29 +539,13 @@ def test_a_sample_moved_without_a_geometry_record_is_refused():
     moved = _sample(10, 15)
     moved["meta"] = {k: v for k, v in moved.get("meta", {}).items() if k != "geometry"}
 
-    class _One(torch.utils.data.Dataset):
-        def __len__(self):
-            return 1
-
-        def __getitem__(self, index):
-            return dict(moved)
-
-        def files(self, index):
-            return {"left": "l.png", "right": "r.png"}
-
-    class _Stored:
-        folder = "nowhere"
-
-        def load(self, files):
-            return entry
-
     with pytest.raises(
         ValueError, match=r"is 10x15, its stored pair 20x30, .* records no geometry"
     ):
-        CachedTeacherDataset(_One(), _Stored(), max_keypoints=4)[0]
-    moved.update(_sample(20, 30))  # the stored size and no record: the identity, accepted
-    moved["meta"] = {k: v for k, v in moved.get("meta", {}).items() if k != "geometry"}
-    assert CachedTeacherDataset(_One(), _Stored(), max_keypoints=4)[0]["teacher"]["kp_mask_l"].any()
+        _cached_sample(moved, entry)
+    stored = _sample(20, 30)  # the stored size and no record: the identity, accepted
+    stored["meta"] = {k: v for k, v in stored.get("meta", {}).items() if k != "geometry"}
+    assert _cached_sample(stored, entry)["teacher"]["kp_mask_l"].any()
 
 
 def test_a_cache_holding_fewer_keypoints_than_training_is_named(caplog):
