@@ -3,7 +3,8 @@
     python experiments/collect.py logs/ablation_full/multiruns/2026-12-13_10-00-00 \
         --metrics test/epe test/bad3 test_noc/epe test_occ/epe
 
-Each job folder of the sweep holds ``.hydra/overrides.yaml`` (what the job changed),
+Each job folder of the sweep holds ``.hydra/overrides.yaml`` (what the job changed; a job that
+was resumed is read from its first sitting's ``run_info.sitting0.json``, see ``_first_sitting``),
 ``.hydra/hydra.yaml`` (the config choices it ran with) and ``results.json`` (``{benchmark:
 {metric: value}}``, written by ``train`` and ``eval``). One row per job and benchmark; the
 columns are the sweep's overrides, then the metrics asked for. When a job is a row of one of
@@ -85,6 +86,7 @@ NOT_RECIPE = {
     "seed",
     "logger",
     "task_name",
+    "ckpt_path",  # a resumed sitting's (README's resume command adds ckpt_path=last)
 }
 NOT_RECIPE_PREFIXES = ("hydra.", "hydra/", "paths.", "logger.")
 # The decoder depth each Table 7 experiment varies.
@@ -190,6 +192,32 @@ def paper_values(
     return label, values
 
 
+def _first_sitting(job: Path) -> tuple[list[str], dict | None]:
+    """The overrides and the composed config the job was launched with.
+
+    Hydra writes ``.hydra/`` again at every launch in the job's folder: a resumed sitting's
+    command (``ckpt_path=last``), or a resume that ``train`` refused, replaced the job's own.
+    ``train`` keeps every sitting's ``run_info`` (its ``overrides``) and ``config_resolved``,
+    the first as ``*.sitting0.*`` once a second sitting ran; older jobs without them are read
+    from ``.hydra/``.
+    """
+    overrides = None
+    for name in ("run_info.sitting0.json", "run_info.json"):
+        if (job / name).is_file():
+            overrides = json.loads((job / name).read_text()).get("overrides")
+            break
+    if overrides is None:
+        path = job / ".hydra" / "overrides.yaml"
+        overrides = (yaml.safe_load(path.read_text()) or []) if path.is_file() else []
+    config = None
+    for path in (job / "config_resolved.sitting0.yaml", job / "config_resolved.yaml",
+                 job / ".hydra" / "config.yaml"):  # fmt: skip
+        if path.is_file():
+            config = yaml.safe_load(path.read_text())
+            break
+    return [str(o) for o in overrides], config
+
+
 def collect(sweep_dir: str | Path) -> list[dict[str, object]]:
     """One dict per (job, benchmark): ``{"job", "overrides", "benchmark", "paper", <metrics>}``.
 
@@ -199,12 +227,7 @@ def collect(sweep_dir: str | Path) -> list[dict[str, object]]:
     rows = []
     for results_path in sorted(Path(sweep_dir).glob("*/results.json")):
         job = results_path.parent
-        overrides_path = job / ".hydra" / "overrides.yaml"
-        overrides = (
-            (yaml.safe_load(overrides_path.read_text()) or []) if overrides_path.is_file() else []
-        )
-        config_path = job / ".hydra" / "config.yaml"
-        config = yaml.safe_load(config_path.read_text()) if config_path.is_file() else None
+        overrides, config = _first_sitting(job)
         match = paper_values(_choices(job, overrides), overrides, config)
         for benchmark, metrics in json.loads(results_path.read_text()).items():
             paper = (

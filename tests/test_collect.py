@@ -149,3 +149,26 @@ def test_the_total_batch_and_precision_come_from_the_job_s_config(
     (tmp_path / "0" / ".hydra" / "config.yaml").write_text(json.dumps(config))
     paper = collect(tmp_path)[0]["paper"]
     assert (paper[0] if paper else None) == row
+
+
+def test_a_resumed_job_is_read_from_its_first_sitting(tmp_path):
+    """Hydra writes ``.hydra/`` again at every launch: a resumed (or refused) sitting's command
+    replaced the job's own, and the job lost its paper row (review, 2026-12-22)."""
+    sceneflow = {"data": "sceneflow", "model": "gwcnet_gc", "icg": "full",
+                 "experiment": "ablation_full", "teacher": "superpoint_superglue"}  # fmt: skip
+    ours = {"test/epe": 0.700}
+    launched = ["+experiment=ablation_full", "icg=none"]
+    # the job as a later sitting left it: .hydra/ holds the resume's command
+    _paper_job(tmp_path, 0, sceneflow, [*launched, "ckpt_path=last", "trainer.max_epochs=-1"],
+               {"sceneflow": ours})  # fmt: skip
+    job = tmp_path / "0"
+    (job / "run_info.sitting0.json").write_text(json.dumps({"overrides": launched}))
+    (job / "run_info.json").write_text(json.dumps({"overrides": [*launched, "ckpt_path=last"]}))
+    (row,) = collect(tmp_path)
+    assert row["overrides"] == launched
+    assert row["paper"][0] == "Table 4, gwcnet none / Table 6"
+    # one sitting: its run_info; ckpt_path alone says nothing of the recipe
+    (job / "run_info.sitting0.json").unlink()
+    (row,) = collect(tmp_path)
+    assert row["overrides"] == [*launched, "ckpt_path=last"]
+    assert row["paper"][0] == "Table 4, gwcnet none / Table 6"

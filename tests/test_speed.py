@@ -160,6 +160,9 @@ def test_markdown_block_is_appended_and_names_the_machine(speed_run):
     assert f"- cached / none, round by round: median {paired['median']:.2f} [quartiles" in block
     cost = record["models"]["gwcnet_cpu"]["train_step"]["heads_cost"]["icg_cached"]
     assert f"- the heads' cost in the cached step, from the parts: {cost['total_s']:.3f} s" in block
+    # a signed share, once (a negative one came out as "+-4.3 %")
+    assert f"{cost['total_s']:.3f} s = {100 * cost['share']:+.1f} % of the" in block
+    assert "+-" not in block
     assert "- CPU allocator: freed memory kept for reuse (`keep_freed_memory`)" in block
     mkl_line = {
         "intel": "- MKL: its Intel code path\n",

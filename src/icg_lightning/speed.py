@@ -837,7 +837,7 @@ def markdown_block(record: dict[str, Any]) -> str:
                     c = t["heads_cost"][key]
                     lines.append(
                         f"- the heads' cost in the {label} step, from the parts: "
-                        f"{c['total_s']:.3f} s = +{100 * c['share']:.1f} % of the `icg=none` step "
+                        f"{c['total_s']:.3f} s = {100 * c['share']:+.1f} % of the `icg=none` step "
                         f"(forward {c['forward_s']:.3f} s, extra backward "
                         f"{c['extra_backward_s']:.3f} s, extra optimizer "
                         f"{c['extra_optimizer_s']:.3f} s)"

@@ -61,7 +61,10 @@ def channels_last_(module: nn.Module) -> nn.Module:
     In place; returns ``module``. cuDNN and oneDNN give a channels_last output when either the
     input or the weight is channels_last, so the 2-D layers run NHWC from the first convolution
     on without touching the inputs (on the CPU the tests see the unary features come out NHWC);
-    later ops accept either layout. 3-D convolutions (5-D
+    later ops accept either layout. That holds for GwcNet; in IGEV-Stereo about a quarter of the
+    2-D convolution calls (the GRUs' and motion encoder's, after concatenations and resampling
+    that give NCHW tensors) still get NCHW inputs, and each pays a layout conversion (counted on
+    the CPU by a review, 74 of 307 calls of `igev_cpu`; not measured on a GPU). 3-D convolutions (5-D
     weights, the cost-volume aggregation) are left as they are: only the 2-D parts change.
     Values are the same up to the reduction order of the convolution kernels.
 
