@@ -506,19 +506,25 @@ def test_gradient_ratios_are_written_once_at_the_steps_they_are_computed(tmp_pat
     assert all(value > 0 for _, value in ratios)
 
 
+def _small_study(tmp_path, arms: list[str], work_dir: str):
+    """The study's config with its results and runs under ``tmp_path``, ``arms`` at seed 0."""
+    cfg = OmegaConf.create(OmegaConf.to_container(STUDY, resolve=False))
+    with open_dict(cfg):
+        cfg.results_dir = str(tmp_path / "results")
+        cfg.runs_dir = str(tmp_path / "runs")
+        cfg.paths = {"data_dir": "data", "log_dir": "logs", "work_dir": work_dir}
+        cfg.only = arms
+        cfg.seeds = [0]
+        del cfg["hydra"]  # the runner's own folder: ${now:} resolves only under Hydra
+    return cfg
+
+
 def test_a_failed_run_ends_the_study_with_an_error_naming_it(tmp_path, monkeypatch):
     """A run that failed was logged and the study exited 0, so a loop rerunning it until it
     is complete could not tell (a review found it)."""
     import icg_lightning.study as study
 
-    cfg = OmegaConf.create(OmegaConf.to_container(STUDY, resolve=False))
-    with open_dict(cfg):
-        cfg.results_dir = str(tmp_path / "results")
-        cfg.runs_dir = str(tmp_path / "runs")
-        cfg.paths = {"data_dir": "data", "log_dir": "logs", "work_dir": "."}
-        cfg.only = ["none", "full"]
-        cfg.seeds = [0]
-        del cfg["hydra"]  # the runner's own folder: ${now:} resolves only under Hydra
+    cfg = _small_study(tmp_path, ["none", "full"], work_dir=".")
     ran = []
 
     def fake_run(run, cfg):
@@ -542,14 +548,7 @@ def test_a_runs_record_names_the_codes_revision_wherever_the_study_started(tmp_p
     import icg_lightning.study as study
     from icg_lightning.provenance import git_revision
 
-    cfg = OmegaConf.create(OmegaConf.to_container(STUDY, resolve=False))
-    with open_dict(cfg):
-        cfg.results_dir = str(tmp_path / "results")
-        cfg.runs_dir = str(tmp_path / "runs")
-        cfg.paths = {"data_dir": "data", "log_dir": "logs", "work_dir": str(tmp_path)}
-        cfg.only = ["none"]
-        cfg.seeds = [0]
-        del cfg["hydra"]
+    cfg = _small_study(tmp_path, ["none"], work_dir=str(tmp_path))
     OmegaConf.resolve(cfg)
     (run,) = plan(cfg)
 

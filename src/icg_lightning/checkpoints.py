@@ -11,6 +11,7 @@ Two formats are read:
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -165,6 +166,12 @@ def renamed_key(key: str) -> str:
     return key
 
 
+def heads_state_dict(state: Mapping[str, Any]) -> dict[str, Any]:
+    """The ICG heads' entries of a training checkpoint's ``state_dict``: ``icg.*`` without the
+    prefix, under the names the code uses now (:func:`renamed_key`)."""
+    return {renamed_key(k[len("icg.") :]): v for k, v in state.items() if str(k).startswith("icg.")}
+
+
 def _run_config(ckpt_path: Path | None) -> DictConfig | None:
     """The config of the run that wrote ``ckpt_path``: its ``config_resolved.yaml`` or
     ``.hydra/config.yaml``, found in the checkpoint's folder or up to three folders above
@@ -194,11 +201,7 @@ def build_icg_heads(
         teacher cannot be built (its weight files are not at the paths training used: they
         are only needed for these pictures).
     """
-    state = {
-        renamed_key(k[len("icg.") :]): v
-        for k, v in ckpt["state_dict"].items()
-        if k.startswith("icg.")
-    }
+    state = heads_state_dict(ckpt["state_dict"])
     if not state:
         return None, None, "the checkpoint holds no ICG heads (icg=none, or an exported network)"
     icg_cfg, teacher_cfg = ckpt.get("icg_config"), ckpt.get("teacher_config")

@@ -101,7 +101,8 @@ def export_network(ckpt_path: str | Path, output: str | Path) -> Path:
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
     exported = {"state_dict": net.state_dict(), "model_config": ckpt["model_config"]}
-    torch.save({**exported, "kind": EXPORTED_KIND}, output)
+    exported["kind"] = EXPORTED_KIND  # what tells the file from a training checkpoint
+    torch.save(exported, output)
     n_params = sum(p.numel() for p in net.parameters())
     log.info("exported %s (%d parameters) to %s", type(net).__name__, n_params, output)
     return output

@@ -31,7 +31,7 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import IterableDataset
 
-from icg_lightning.checkpoints import renamed_key
+from icg_lightning.checkpoints import heads_state_dict
 from icg_lightning.data.datamodule import use_rank_loader_state
 from icg_lightning.icg.assignment import autocast_off, full_precision
 from icg_lightning.icg.losses import mutual_matches
@@ -569,10 +569,10 @@ class StereoLitModule(pl.LightningModule):
         # Heads saved before a rename (``qkv_q`` -> ``to_q``): Lightning loads the state dict
         # strictly right after this hook, so the keys take their current names here.
         state = checkpoint.get("state_dict") or {}
+        heads = heads_state_dict(state)
         for key in [k for k in state if k.startswith("icg.")]:
-            new = "icg." + renamed_key(key[len("icg.") :])
-            if new != key:
-                state[new] = state.pop(key)
+            del state[key]
+        state.update({f"icg.{k}": v for k, v in heads.items()})
         if self._trainer is not None:  # under DDP: each rank resumes its own loader
             use_rank_loader_state(checkpoint, self.global_rank, self.trainer.world_size)
         self.stream_record = list(checkpoint.get("stream_record", self.stream_record))

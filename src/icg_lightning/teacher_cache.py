@@ -428,7 +428,7 @@ class CachedTeacherDataset(Dataset):
             # No record of a transform: the sample must be the stored image as it is (a resize
             # or crop that does not compose meta["geometry"] would get targets in another frame;
             # a flip that keeps the size cannot be told, see data/geometry.py).
-            pad = [int(v) for v in meta.get("pad") or (0, 0, 0, 0)]
+            pad = [0, 0, 0, 0] if meta.get("pad") is None else [int(v) for v in meta["pad"]]
             h, w = sample["left"].shape[-2:]
             seen = [int(h) - pad[2] - pad[3], int(w) - pad[0] - pad[1]]
             if seen != [int(v) for v in entry["size"]]:

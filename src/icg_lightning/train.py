@@ -32,10 +32,10 @@ from icg_lightning.callbacks import LAST_NAME, find_last_checkpoint
 from icg_lightning.checkpoints import (
     INIT_ONLY_OPTIONS,
     CheckpointError,
+    heads_state_dict,
     instantiate_for_weights,
     load_checkpoint,
     load_network_weights,
-    renamed_key,
 )
 from icg_lightning.data.verify import dataset_files
 from icg_lightning.provenance import keep_earlier_sitting, write_run_info
@@ -335,11 +335,7 @@ def _heads_fit(cfg: DictConfig, ckpt: dict[str, Any]) -> bool:
     if not isinstance(heads, nn.Module):  # a partial waiting for the network's feature shape
         heads = heads(feature_channels=net.feature_channels, feature_stride=net.feature_stride)
     here = {k: tuple(v.shape) for k, v in heads.state_dict().items()}
-    there = {
-        renamed_key(k[len("icg.") :]): tuple(v.shape)
-        for k, v in ckpt["state_dict"].items()
-        if str(k).startswith("icg.")
-    }
+    there = {k: tuple(v.shape) for k, v in heads_state_dict(ckpt["state_dict"]).items()}
     return here == there
 
 

@@ -262,6 +262,11 @@ def instantiate_list(cfg: DictConfig | None) -> list[Any]:
     return [hydra.utils.instantiate(c) for c in cfg.values() if c is not None and "_target_" in c]
 
 
+def data_options() -> list[str]:
+    """The names of the data options, ``conf/data/<name>.yaml``, sorted."""
+    return sorted(p.stem for p in (CONF_DIR / "data").glob("*.yaml"))
+
+
 def data_option_config(name: str) -> dict[str, Any]:
     """The data option ``conf/data/<name>.yaml`` as Hydra composes it, unresolved.
 
@@ -272,8 +277,7 @@ def data_option_config(name: str) -> dict[str, Any]:
     """
     path = CONF_DIR / "data" / f"{name}.yaml"
     if not path.is_file():
-        options = sorted(p.stem for p in (CONF_DIR / "data").glob("*.yaml"))
-        raise ValueError(f"unknown data option {name!r}: no {path}; options: {options}")
+        raise ValueError(f"unknown data option {name!r}: no {path}; options: {data_options()}")
     overrides = [f"data={name}", "teacher=none", "icg=none"]  # build nothing else worth a look
     if GlobalHydra.instance().is_initialized():  # inside a Hydra app: its own config search path
         composed = compose(config_name="train", overrides=overrides)
@@ -295,7 +299,7 @@ def benchmark_names(cfg: DictConfig) -> list[str]:
     """
     names = cfg.get("test_benchmarks") or []
     names = [names] if isinstance(names, str) else [str(name) for name in names]
-    options = sorted(p.stem for p in (CONF_DIR / "data").glob("*.yaml"))
+    options = data_options()
     unknown = [name for name in names if name not in options]
     if unknown:
         raise ValueError(

@@ -115,12 +115,9 @@ def rank_loader_state(state: Mapping[str, Any], rank: int, world: int, marked: b
     state holds a random sampler's position, which the ranks' distributed samplers cannot take.
     """
     per_rank = state.get("train_loader_per_rank")
-    if world == 1:
-        if per_rank:
-            raw = per_rank[0]
-            return {**raw, "_iterator_finished": True} if state.get("iterator_finished") else raw
+    if world == 1 and not per_rank:
         return state.get("train_loader")
-    if per_rank is not None and len(per_rank) == world:
+    if per_rank and (world == 1 or len(per_rank) == world):
         raw = per_rank[rank]
         finished = marked and state.get("iterator_finished")
         return {**raw, "_iterator_finished": True} if finished else raw
@@ -417,7 +414,7 @@ class StereoDataModule(pl.LightningDataModule):
         # copy is marked: Lightning's own copy, which it loads into a run restored inside an
         # epoch (a best checkpoint, saved at a validation's end), is the raw state.
         state = {**raw, "_iterator_finished": True} if finished else raw
-        _, world = self._rank()
+        rank, world = self._rank()
         if world == 1 or not torch.distributed.is_initialized():
             return {"train_loader": state}
         states: list[Any] = [None] * world
@@ -425,7 +422,7 @@ class StereoDataModule(pl.LightningDataModule):
         # the epoch whose order the loader draws, or after an epoch's last batch the next one
         epoch = int(trainer.fit_loop.epoch_progress.current.processed)
         return {
-            "train_loader": state if trainer.global_rank == 0 else None,
+            "train_loader": state if rank == 0 else None,
             "train_loader_per_rank": states,
             "iterator_finished": finished,
             "epoch": epoch,

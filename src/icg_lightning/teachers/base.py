@@ -181,7 +181,8 @@ class Teacher(nn.Module):
         b, _, height, width = left.shape
         with torch.no_grad(), torch.autocast(left.device.type, enabled=False):
             # the teacher's own dtype: float32 as built, float64 after `.double()` (a reference)
-            dtype = next(self.parameters(), left.new_empty(0, dtype=torch.float32)).dtype
+            param = next(self.parameters(), None)
+            dtype = torch.float32 if param is None else param.dtype
             images = self.prepare(torch.cat([left, right]).to(dtype))
             size = (images.shape[-2], images.shape[-1])
             # float32 whatever the input's dtype: a bfloat16 scale (1.9902 -> 1.9922) moves
